@@ -14,6 +14,7 @@ STAMPS="$VENV/.dcc-stamps"
 LOG="$ROOT/.setup.log"
 
 die() { echo "setup: $*" >&2; exit 1; }
+trap 'echo "setup: unexpected failure at scripts/setup.sh line $LINENO (log: $LOG); re-run make setup" >&2' ERR
 
 # Run a stage quietly; on failure show the log tail and a one-line error.
 run_quiet() {
@@ -78,7 +79,7 @@ fix_wheel_cmake_paths() {
   local py_inc np_inc
   py_inc="$("$VPY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
   np_inc="$("$VPY" -c 'import numpy; print(numpy.get_include())')"
-  grep -rlE '/opt/python/cp3[0-9]+-cp3[0-9]+' "$VENV/share" --include='*.cmake' 2>/dev/null \
+  { grep -rlE '/opt/python/cp3[0-9]+-cp3[0-9]+' "$VENV/share" --include='*.cmake' 2>/dev/null || true; } \
     | while read -r f; do
         sed -i -E \
           -e "s#/opt/python/cp3[0-9]+-cp3[0-9]+/lib/python3\.[0-9]+/site-packages/numpy/_core/include#$np_inc#g" \
@@ -103,10 +104,6 @@ if ! stamp_ok msgs "$msgs_hash" || ! "$VPY" -c 'import dcc_msgs.msg' >/dev/null 
   fi
   run_quiet "building dcc_msgs" cmake --build "$BUILD" -j "$(nproc)"
   run_quiet "installing dcc_msgs" cmake --install "$BUILD"
-  if [ "$SYSTEM_ROS" = 1 ]; then
-    # rosidl installs Python packages under lib/pythonX.Y/site-packages of the prefix: the venv's own.
-    :
-  fi
   "$VPY" -c 'import dcc_msgs.msg' >>"$LOG" 2>&1 || die "dcc_msgs built but does not import from $VPY (log: $LOG)"
   stamp_write msgs "$msgs_hash"
 fi

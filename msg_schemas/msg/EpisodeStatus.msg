@@ -14,6 +14,8 @@ uint8 ABORTED=4
 uint8 state
 
 uint16 agents_on_goal
+# (requester, receiver) pairs the agents reported for the step just applied.
+uint32 requests
 # Agents whose action did not arrive before the step deadline (they stayed put this step).
 uint16[] missing_ids
 # Agents declared lost (no action for several consecutive steps).

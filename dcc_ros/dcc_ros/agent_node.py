@@ -1,0 +1,420 @@
+"""`dcc_agent`: one DCC agent as an rclpy node holding a TorchScript policy.
+
+Per step t, driven by the messages that arrive (no fixed sleeps):
+  1. Observation(t) from the simulator -> `propose`: message e_i and the scope C_i.
+  2. Round 1: one Request to every FOV neighbour j (FOV is symmetric, so j expects exactly one Request from
+     each of its own FOV neighbours): with e_i if j is in C_i, else an empty decline notice.
+  3. When every FOV neighbour has been heard (or the bounded wait ran out): `answer` the requests with
+     e1_i and send a Reply to each requester.
+  4. When every j in C_i has replied (or the bounded wait ran out): `decide` -> action, next hidden state;
+     publish the Action.
+Messages that do not belong to the current step are dropped, counted by kind and logged once.
+
+Several agents can share one process (`agent_ids` parameter): one policy file, one executor.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import rclpy
+import torch
+from dcc_core.policy import load_any_policy
+from dcc_msgs.msg import Action, Observation, Reply, Request
+from geometry_msgs.msg import Point
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from visualization_msgs.msg import Marker, MarkerArray
+
+from dcc_core.grid import NUM_ACTIONS
+
+from .common import (
+    LATCHED_QOS,
+    MESSAGE_SIZE,
+    WRITER_QOS,
+    AgentObservation,
+    DropCounter,
+    action_topic,
+    decode_observation,
+    float_array,
+    inbox_qos,
+    markers_topic,
+    observation_topic,
+    reply_topic,
+    request_topic,
+    vector_of,
+    writer_qos,
+)
+
+EMPTY = np.zeros(0, dtype=np.float32)
+
+
+@dataclass
+class StepWork:
+    """What one agent holds while it works on one step."""
+
+    obs: AgentObservation
+    started: float
+    e: torch.Tensor
+    neighbours: dict[int, tuple[int, int]]  # id -> offset (neighbour - self)
+    scope: list[int]  # C_i, ascending
+    heard: set[int] = field(default_factory=set)
+    requests: dict[int, np.ndarray] = field(default_factory=dict)  # requester -> e_j
+    replies: dict[int, np.ndarray] = field(default_factory=dict)  # replier -> e1_j
+    e1: torch.Tensor | None = None
+    timed_out: set[int] = field(default_factory=set)
+    done: bool = False
+
+    @property
+    def key(self) -> tuple[int, int]:
+        return (self.obs.episode_id, self.obs.step)
+
+
+@dataclass
+class AgentConfig:
+    """The agent's ROS parameters (declared on the host node, see `main`)."""
+
+    num_agents: int = 0
+    comm_mode: str = ""  # empty: the policy file's own mode
+    request_timeout_s: float = 2.0
+    reply_timeout_s: float = 2.0
+    best_effort: bool = False
+    publish_markers: bool = False
+    resolution: float = 1.0
+
+
+class AgentNode(Node):
+    def __init__(self, agent_id: int, policy, config: AgentConfig) -> None:  # noqa: ANN001
+        super().__init__(f"dcc_agent_{agent_id}", namespace=f"agent_{agent_id}", start_parameter_services=False)
+        self.agent_id = agent_id
+        self.num_agents = config.num_agents
+        if self.num_agents and not 0 <= agent_id < self.num_agents:
+            raise ValueError(f"agent id {agent_id} out of range for num_agents={self.num_agents}")
+        self.policy = policy
+        self.comm_mode = config.comm_mode or str(policy.comm_mode)
+        if self.comm_mode not in ("dcc", "rr-n2", "none"):
+            raise ValueError(f"unknown comm_mode {self.comm_mode!r} (dcc, rr-n2 or none)")
+        self.request_timeout = config.request_timeout_s
+        self.reply_timeout = config.reply_timeout_s
+        self.best_effort = config.best_effort
+        self.publish_markers = config.publish_markers
+        self.resolution = config.resolution
+
+        self.drops = DropCounter(self.get_logger())
+        self.hidden = torch.zeros(int(policy.hidden_size))
+        self.episode_id: int | None = None
+        self.work: StepWork | None = None
+        self.early: dict[tuple[int, int], list[Request | Reply]] = {}
+        self.request_pubs: dict[int, rclpy.publisher.Publisher] = {}
+        self.reply_pubs: dict[int, rclpy.publisher.Publisher] = {}
+        self.last_done: tuple[int, int] = (-1, -1)
+
+        self.action_pub = self.create_publisher(Action, action_topic(agent_id), WRITER_QOS)
+        self.marker_pub = (self.create_publisher(MarkerArray, markers_topic(agent_id), LATCHED_QOS)
+                           if self.publish_markers else None)
+        self.create_subscription(Observation, observation_topic(agent_id), self.on_observation, LATCHED_QOS)
+        self.create_subscription(Request, request_topic(agent_id), self.on_request, inbox_qos(self.best_effort))
+        self.create_subscription(Reply, reply_topic(agent_id), self.on_reply, inbox_qos(self.best_effort))
+        # One timer bounds every wait; it is re-armed when a wait starts and cancelled when it ends.
+        self.wait_timer = self.create_timer(max(self.request_timeout, 1e-3), self.on_wait_timeout)
+        self.wait_timer.cancel()
+
+    # --- publishers to neighbours, created when first needed ---------------------------------------
+    def _publisher(self, table: dict, msg_type: type, topic_of, peer: int):  # noqa: ANN001
+        pub = table.get(peer)
+        if pub is None:
+            pub = table[peer] = self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort))
+        return pub
+
+    def ensure_peer_publishers(self, peers: range | list[int]) -> None:
+        """Create round-1 and round-2 publishers ahead of the first step (the launcher does this)."""
+        for j in peers:
+            if j != self.agent_id:
+                self._publisher(self.request_pubs, Request, request_topic, j)
+                self._publisher(self.reply_pubs, Reply, reply_topic, j)
+
+    # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
+    def on_observation(self, msg: Observation) -> None:
+        if msg.agent_id != self.agent_id:
+            self.drops.drop("observation-for-other-agent", f"agent_id {msg.agent_id}")
+            return
+        try:
+            obs = decode_observation(msg)
+        except ValueError as err:
+            self.drops.drop("malformed-observation", str(err))
+            return
+        if self.episode_id is not None and obs.episode_id != self.episode_id:
+            self.get_logger().info(f"episode {obs.episode_id} starts: hidden state reset")
+            self.early.clear()
+        if obs.episode_id != self.episode_id or obs.step == 0:
+            self.hidden = torch.zeros_like(self.hidden)
+        self.episode_id = obs.episode_id
+        key = (obs.episode_id, obs.step)
+        if key <= self.last_done or (self.work is not None and key <= self.work.key):
+            self.drops.drop("stale-observation", f"episode {obs.episode_id} step {obs.step}")
+            return
+        started = time.monotonic()
+        last_act = torch.zeros(NUM_ACTIONS)
+        if obs.previous_action >= 0:
+            last_act[obs.previous_action] = 1.0
+        offsets = torch.from_numpy(obs.neighbor_offsets)
+        e, request_mask = self.policy.propose(torch.from_numpy(obs.fov), last_act, offsets, self.hidden,
+                                              self.comm_mode)
+        ids = obs.neighbor_ids.tolist()
+        scope = [j for j, r in zip(ids, request_mask.tolist(), strict=True) if r]
+        neighbours = {j: (int(o[0]), int(o[1])) for j, o in zip(ids, obs.neighbor_offsets, strict=True)}
+        self.work = StepWork(obs=obs, started=started, e=e, scope=scope, neighbours=neighbours)
+        e_vec = float_array(e.numpy())
+        empty = float_array(EMPTY)
+        for j, (dx, dy) in self.work.neighbours.items():
+            req = Request()
+            req.header.stamp = self.get_clock().now().to_msg()
+            req.episode_id, req.step = obs.episode_id, obs.step
+            req.sender_id, req.receiver_id = self.agent_id, j
+            req.requested = j in scope
+            req.dx, req.dy = dx, dy  # receiver - sender
+            req.message = e_vec if req.requested else empty
+            self._publisher(self.request_pubs, Request, request_topic, j).publish(req)
+        self._arm_wait(self.request_timeout)
+        for early in self.early.pop(key, []):
+            (self.on_request if isinstance(early, Request) else self.on_reply)(early)
+        self.early = {k: v for k, v in self.early.items() if k > key}
+        self._advance()
+
+    # --- message intake --------------------------------------------------------------------------------
+    def _admit(self, msg: Request | Reply, kind: str) -> StepWork | None:
+        """The current step's work if `msg` belongs to it; buffers early messages; drops the rest."""
+        if msg.receiver_id != self.agent_id:
+            self.drops.drop(f"{kind}-wrong-receiver", f"receiver {msg.receiver_id}")
+            return None
+        if self.num_agents and not 0 <= msg.sender_id < self.num_agents:
+            self.drops.drop(f"{kind}-unknown-sender", f"sender {msg.sender_id}")
+            return None
+        key = (msg.episode_id, msg.step)
+        work = self.work
+        current = work.key if work is not None else self.last_done
+        if key > current:
+            # A neighbour may be a step ahead of our own observation; keep a bounded buffer.
+            if len(self.early) < 4 and sum(map(len, self.early.values())) < 1024:
+                self.early.setdefault(key, []).append(msg)
+            else:
+                self.drops.drop(f"{kind}-too-early", f"episode {msg.episode_id} step {msg.step}")
+            return None
+        if work is None or key != work.key or work.done:
+            self.drops.drop(f"{kind}-stale", f"episode {msg.episode_id} step {msg.step}")
+            return None
+        if msg.sender_id not in work.neighbours:
+            self.drops.drop(f"{kind}-not-a-neighbour", f"sender {msg.sender_id}")
+            return None
+        dx, dy = work.neighbours[msg.sender_id]
+        if (msg.dx, msg.dy) != (-dx, -dy):
+            self.drops.drop(f"{kind}-bad-offset", f"sender {msg.sender_id} says ({msg.dx}, {msg.dy})")
+            return None
+        return work
+
+    @staticmethod
+    def _valid_vector(msg: Request | Reply) -> np.ndarray | None:
+        vec = vector_of(msg.message)
+        if vec.size != MESSAGE_SIZE or not np.isfinite(vec).all():
+            return None
+        return vec
+
+    def on_request(self, msg: Request) -> None:
+        work = self._admit(msg, "request")
+        if work is None:
+            return
+        if msg.sender_id in work.heard:
+            self.drops.drop("request-duplicate", f"sender {msg.sender_id}")
+            return
+        if work.e1 is not None:
+            self.drops.drop("request-late", f"sender {msg.sender_id} after the bounded wait")
+            return
+        if msg.requested:
+            vec = self._valid_vector(msg)
+            if vec is None:
+                self.drops.drop("request-bad-vector", f"sender {msg.sender_id}, {len(msg.message)} values")
+                return
+            work.requests[msg.sender_id] = vec
+        elif len(msg.message):
+            self.drops.drop("request-bad-vector", f"decline from {msg.sender_id} carries a vector")
+            return
+        work.heard.add(msg.sender_id)
+        self._advance()
+
+    def on_reply(self, msg: Reply) -> None:
+        work = self._admit(msg, "reply")
+        if work is None:
+            return
+        if msg.sender_id not in work.scope:
+            self.drops.drop("reply-unrequested", f"sender {msg.sender_id}")
+            return
+        if msg.sender_id in work.replies:
+            self.drops.drop("reply-duplicate", f"sender {msg.sender_id}")
+            return
+        vec = self._valid_vector(msg)
+        if vec is None:
+            self.drops.drop("reply-bad-vector", f"sender {msg.sender_id}, {len(msg.message)} values")
+            return
+        work.replies[msg.sender_id] = vec
+        self._advance()
+
+    # --- steps 3 and 4 ------------------------------------------------------------------------------------
+    def _offsets_to(self, work: StepWork, senders: list[int]) -> torch.Tensor:
+        """Offsets self - sender, the form the attention takes."""
+        off = [(-work.neighbours[j][0], -work.neighbours[j][1]) for j in senders]
+        return torch.tensor(off, dtype=torch.long).reshape(-1, 2)
+
+    def _stack(self, vectors: dict[int, np.ndarray], senders: list[int]) -> torch.Tensor:
+        if not senders:
+            return torch.zeros(0, MESSAGE_SIZE)
+        return torch.from_numpy(np.stack([vectors[j] for j in senders]))
+
+    def _advance(self, timed_out: bool = False) -> None:
+        work = self.work
+        if work is None or work.done:
+            return
+        if work.e1 is None:
+            missing = set(work.neighbours) - work.heard
+            if missing and not timed_out:
+                return
+            work.timed_out |= missing
+            requesters = sorted(work.requests)  # ascending id, as the in-process rollout orders them
+            work.e1 = self.policy.answer(work.e, self._stack(work.requests, requesters),
+                                         self._offsets_to(work, requesters))
+            e1_vec = float_array(work.e1.numpy())
+            for j in requesters:
+                rep = Reply()
+                rep.header.stamp = self.get_clock().now().to_msg()
+                rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
+                rep.sender_id, rep.receiver_id = self.agent_id, j
+                rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
+                rep.message = e1_vec
+                self._publisher(self.reply_pubs, Reply, reply_topic, j).publish(rep)
+            self._arm_wait(self.reply_timeout)
+            timed_out = False
+        missing = [j for j in work.scope if j not in work.replies and j not in work.timed_out]
+        if missing and not timed_out:
+            return
+        work.timed_out |= set(missing)
+        repliers = sorted(work.replies)
+        action, q, hidden_next = self.policy.decide(work.e1, self._stack(work.replies, repliers),
+                                                    self._offsets_to(work, repliers))
+        self.wait_timer.cancel()
+        work.done = True
+        self.hidden = hidden_next
+        self.last_done = work.key
+        out = Action()
+        out.header.stamp = self.get_clock().now().to_msg()
+        out.episode_id, out.step, out.agent_id = work.obs.episode_id, work.obs.step, self.agent_id
+        out.action = int(action)
+        out.q_values = float_array(q.numpy())
+        out.requested_ids = work.scope
+        out.timed_out_ids = sorted(work.timed_out)
+        out.compute_ms = float((time.monotonic() - work.started) * 1e3)
+        self.action_pub.publish(out)
+        if self.marker_pub is not None:
+            self.marker_pub.publish(self._markers(work))
+
+    def _arm_wait(self, seconds: float) -> None:
+        self.wait_timer.cancel()
+        self.wait_timer.timer_period_ns = int(max(seconds, 1e-3) * 1e9)
+        self.wait_timer.reset()
+
+    def on_wait_timeout(self) -> None:
+        self.wait_timer.cancel()
+        if self.work is not None and not self.work.done:
+            self._advance(timed_out=True)
+
+    def _markers(self, work: StepWork) -> MarkerArray:
+        """RViz: this agent and its request edges of the step, in the map frame (metres)."""
+        res = self.resolution
+        x, y = work.obs.cell
+
+        def point(cx: float, cy: float) -> Point:
+            return Point(x=(cy + 0.5) * res, y=(cx + 0.5) * res, z=0.0)
+
+        me = Marker(ns="agents", id=self.agent_id, type=Marker.SPHERE, action=Marker.ADD)
+        me.header.frame_id = "map"
+        me.pose.position = point(x, y)
+        me.pose.orientation.w = 1.0
+        me.scale.x = me.scale.y = me.scale.z = 0.8 * res
+        me.color.r, me.color.g, me.color.b, me.color.a = 0.1, 0.4, 0.9, 1.0
+        edges = Marker(ns="requests", id=self.agent_id, type=Marker.LINE_LIST, action=Marker.ADD)
+        edges.header.frame_id = "map"
+        edges.pose.orientation.w = 1.0
+        edges.scale.x = 0.1 * res
+        edges.color.r, edges.color.g, edges.color.b, edges.color.a = 0.95, 0.3, 0.1, 1.0
+        for j in work.scope:
+            dx, dy = work.neighbours[j]
+            edges.points += [point(x, y), point(x + dx, y + dy)]
+        return MarkerArray(markers=[me, edges])
+
+
+def parse_ids(text: str) -> list[int]:
+    """'3' -> [3]; '0,2,5' -> [0, 2, 5]; '4-7' -> [4, 5, 6, 7]."""
+    ids: list[int] = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        if "-" in part:
+            lo, hi = part.split("-", 1)
+            ids += range(int(lo), int(hi) + 1)
+        else:
+            ids.append(int(part))
+    if not ids:
+        raise ValueError("no agent id given")
+    return ids
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`."""
+    rclpy.init(args=argv)
+    torch.set_num_threads(1)  # one agent = one robot's CPU share; also keeps results thread-count free
+    host = rclpy.create_node("dcc_agent_host", start_parameter_services=False)
+    host.declare_parameter("agent_ids", "0")
+    host.declare_parameter("policy", "")
+    host.declare_parameter("precreate_publishers", True)
+    defaults = AgentConfig()
+    for name, value in vars(defaults).items():
+        host.declare_parameter(name, value)
+    g = host.get_parameter
+    executor = SingleThreadedExecutor()
+    nodes: list[AgentNode] = []
+    try:
+        ids = parse_ids(str(g("agent_ids").value))
+        policy_path = str(g("policy").value)
+        if not policy_path:
+            raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")
+        policy = load_any_policy(policy_path)
+        config = AgentConfig(**{name: g(name).value for name in vars(defaults)})
+        for i in ids:
+            node = AgentNode(i, policy, config)
+            nodes.append(node)
+            executor.add_node(node)
+        num_agents = int(g("num_agents").value)
+        if bool(g("precreate_publishers").value) and num_agents:
+            # Endpoints exist before the first step, so discovery is done when the episode starts.
+            for node in nodes:
+                node.ensure_peer_publishers(range(num_agents))
+    except (ValueError, FileNotFoundError, RuntimeError) as err:
+        print(f"dcc_agent: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    host.get_logger().info(f"agents {ids} ready ({nodes[0].comm_mode}, policy {policy_path})")
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in nodes:
+            if node.drops.total():
+                print(f"dcc_agent_{node.agent_id}: dropped {dict(node.drops.counts)}", file=sys.stderr)
+        executor.shutdown()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

@@ -1,0 +1,170 @@
+"""Topic names, QoS profiles, message conversions and drop accounting shared by the dcc_ros nodes.
+
+One place for each: every node names topics and chooses QoS through this module.
+"""
+
+from __future__ import annotations
+
+import array
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from dcc_msgs.msg import Observation
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from dcc_core.grid import FOV_RADIUS, OBS_SHAPE
+
+MESSAGE_SIZE = 256
+FOV_LEN = int(np.prod(OBS_SHAPE))
+
+# --- topics -------------------------------------------------------------------------------------
+MAP_TOPIC = "/dcc/map"
+STATUS_TOPIC = "/dcc/status"
+POSES_TOPIC = "/dcc/poses"
+GOALS_TOPIC = "/dcc/goals"
+COMM_STATS_TOPIC = "/dcc/comm_stats"
+
+
+def agent_ns(agent_id: int) -> str:
+    return f"/agent_{agent_id}"
+
+
+def observation_topic(agent_id: int) -> str:
+    return f"{agent_ns(agent_id)}/dcc/observation"
+
+
+def action_topic(agent_id: int) -> str:
+    return f"{agent_ns(agent_id)}/dcc/action"
+
+
+def request_topic(agent_id: int) -> str:
+    """The inbox of round 1: only `agent_id` subscribes to it."""
+    return f"{agent_ns(agent_id)}/dcc/request"
+
+
+def reply_topic(agent_id: int) -> str:
+    """The inbox of round 2: only `agent_id` subscribes to it."""
+    return f"{agent_ns(agent_id)}/dcc/reply"
+
+
+def markers_topic(agent_id: int) -> str:
+    return f"{agent_ns(agent_id)}/dcc/markers"
+
+
+def goal_pose_topic(agent_id: int) -> str:
+    return f"{agent_ns(agent_id)}/goal_pose"
+
+
+def robot_pose_topic(agent_id: int) -> str:
+    return f"{agent_ns(agent_id)}/pose"
+
+
+# --- QoS ----------------------------------------------------------------------------------------
+# Latched state (map, status, the current observation): a node that (re)joins late gets the latest one.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Protocol inboxes: reliable, and transient local so that a request sent on a freshly created publisher
+# before discovery matched it is still delivered on match. Depth covers every writer of one step.
+INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+BEST_EFFORT_INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
+                                   reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+BEST_EFFORT_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4,
+                                    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+
+def inbox_qos(best_effort: bool) -> QoSProfile:
+    return BEST_EFFORT_INBOX_QOS if best_effort else INBOX_QOS
+
+
+def writer_qos(best_effort: bool) -> QoSProfile:
+    return BEST_EFFORT_WRITER_QOS if best_effort else WRITER_QOS
+
+
+# --- conversions --------------------------------------------------------------------------------
+def float_array(values: np.ndarray) -> array.array:
+    """A float32 vector in the form rclpy copies fastest into a float32[] field."""
+    return array.array("f", np.ascontiguousarray(values, dtype=np.float32).tobytes())
+
+
+def vector_of(field: array.array | list[float]) -> np.ndarray:
+    if isinstance(field, array.array):
+        return np.frombuffer(field, dtype=np.float32)
+    return np.asarray(field, dtype=np.float32)
+
+
+@dataclass
+class AgentObservation:
+    """The decoded content of one Observation message."""
+
+    episode_id: int
+    step: int
+    agent_id: int
+    fov: np.ndarray  # (6, 9, 9) float32
+    cell: tuple[int, int]
+    goal: tuple[int, int]
+    previous_action: int
+    neighbor_ids: np.ndarray  # (k,) int64, ascending
+    neighbor_offsets: np.ndarray  # (k, 2) int64, neighbour - self
+
+
+def encode_observation(episode_id: int, step: int, agent_id: int, fov: np.ndarray, cell: np.ndarray,
+                       goal: np.ndarray, previous_action: int, neighbor_ids: np.ndarray,
+                       neighbor_offsets: np.ndarray) -> Observation:
+    msg = Observation()
+    msg.episode_id, msg.step, msg.agent_id = int(episode_id), int(step), int(agent_id)
+    msg.fov = array.array("B", np.ascontiguousarray(fov, dtype=np.uint8).tobytes())
+    msg.cell_x, msg.cell_y = int(cell[0]), int(cell[1])
+    msg.goal_x, msg.goal_y = int(goal[0]), int(goal[1])
+    msg.previous_action = int(previous_action)
+    msg.neighbor_ids = array.array("H", np.asarray(neighbor_ids, dtype=np.uint16).tobytes())
+    off = np.asarray(neighbor_offsets, dtype=np.int8).reshape(-1, 2)
+    msg.neighbor_dx = array.array("b", off[:, 0].tobytes())
+    msg.neighbor_dy = array.array("b", off[:, 1].tobytes())
+    return msg
+
+
+def decode_observation(msg: Observation) -> AgentObservation:
+    """Decode and validate; raises ValueError naming the problem."""
+    fov = np.frombuffer(bytes(msg.fov), dtype=np.uint8)
+    if fov.size != FOV_LEN:
+        raise ValueError(f"fov has {fov.size} values, expected {FOV_LEN}")
+    if fov.max(initial=0) > 1:
+        raise ValueError("fov holds values other than 0/1")
+    ids = np.asarray(msg.neighbor_ids, dtype=np.int64)
+    dx = np.asarray(msg.neighbor_dx, dtype=np.int64)
+    dy = np.asarray(msg.neighbor_dy, dtype=np.int64)
+    if not (len(ids) == len(dx) == len(dy)):
+        raise ValueError("neighbor_ids/dx/dy lengths differ")
+    if len(ids) and (np.abs(dx).max() > FOV_RADIUS or np.abs(dy).max() > FOV_RADIUS):
+        raise ValueError("a neighbour offset lies outside the field of view")
+    if len(ids) > 1 and np.any(np.diff(ids) <= 0):
+        raise ValueError("neighbor_ids are not strictly ascending")
+    if not -1 <= msg.previous_action <= 4:
+        raise ValueError(f"previous_action {msg.previous_action} out of range")
+    return AgentObservation(
+        episode_id=msg.episode_id, step=msg.step, agent_id=msg.agent_id,
+        fov=fov.reshape(OBS_SHAPE).astype(np.float32), cell=(msg.cell_x, msg.cell_y),
+        goal=(msg.goal_x, msg.goal_y), previous_action=msg.previous_action,
+        neighbor_ids=ids, neighbor_offsets=np.stack([dx, dy], axis=1) if len(ids) else np.zeros((0, 2), np.int64))
+
+
+class DropCounter:
+    """Counts dropped messages by kind and logs each kind once (then only the count grows)."""
+
+    def __init__(self, logger) -> None:  # noqa: ANN001 - an rclpy RcutilsLogger
+        self.counts: Counter[str] = Counter()
+        self._logger = logger
+
+    def drop(self, kind: str, detail: str) -> None:
+        self.counts[kind] += 1
+        if self.counts[kind] == 1:
+            self._logger.warning(f"dropping {kind} message ({detail}); further drops of this kind are counted")
+
+    def total(self) -> int:
+        return sum(self.counts.values())

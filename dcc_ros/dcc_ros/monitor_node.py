@@ -1,0 +1,219 @@
+"""`dcc_monitor`: counts the swarm's communication on the protocol topics themselves.
+
+Subscribes (raw CDR, so bytes are the bytes on the wire) to every agent's request and reply inbox and to
+the episode status. Per step it counts requests (a Request carrying a message), declines, replies,
+messages and bytes, writes one JSON line per step (`comm_steps.jsonl`, flushed per line) and publishes
+dcc_msgs/CommStats; at the end it writes `comm_pairs.csv` (per agent pair) and `monitor_summary.json`.
+With `bag_path` it also records the protocol topics to a rosbag2 file (pure-Python `rosbags` writer)
+that `ros2 bag info/play` reads.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import rclpy
+from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+
+from .common import COMM_STATS_TOPIC, EVENT_QOS, LATCHED_QOS, STATUS_TOPIC, inbox_qos, reply_topic, request_topic
+
+
+@dataclass
+class StepCounts:
+    episode: int
+    step: int
+    requests: int = 0
+    declines: int = 0
+    replies: int = 0
+    messages: int = 0
+    bytes: int = 0
+    pairs: list[list[int]] = field(default_factory=list)
+
+
+class BagRecorder:
+    """Writes raw CDR messages to a rosbag2 (sqlite3) with the dcc_msgs definitions embedded."""
+
+    def __init__(self, path: Path, topics: list[tuple[str, str]]) -> None:
+        from ament_index_python.packages import get_package_share_directory
+        from rosbags.rosbag2 import Writer
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        store = get_typestore(Stores.ROS2_JAZZY)
+        share = Path(get_package_share_directory("dcc_msgs")) / "msg"
+        for name in ("Request", "Reply", "EpisodeStatus"):
+            store.register(get_types_from_msg((share / f"{name}.msg").read_text(), f"dcc_msgs/msg/{name}"))
+        self.writer = Writer(path, version=8)
+        self.writer.open()
+        self.connections = {topic: self.writer.add_connection(topic, msgtype, typestore=store)
+                            for topic, msgtype in topics}
+
+    def write(self, topic: str, data: bytes) -> None:
+        self.writer.write(self.connections[topic], time.time_ns(), data)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class MonitorNode(Node):
+    def __init__(self) -> None:
+        super().__init__("dcc_monitor")
+        self.declare_parameter("num_agents", 8)
+        self.declare_parameter("out_dir", "")
+        self.declare_parameter("bag_path", "")
+        self.declare_parameter("best_effort", False)
+        n = int(self.get_parameter("num_agents").value)
+        out = str(self.get_parameter("out_dir").value)
+        self.out_dir = Path(out) if out else None
+        best_effort = bool(self.get_parameter("best_effort").value)
+        if n < 1:
+            raise ValueError(f"num_agents must be >= 1, got {n}")
+        self.steps: dict[tuple[int, int], StepCounts] = {}
+        self.pair_counts: dict[tuple[int, int], Counter[str]] = defaultdict(Counter)
+        self.totals: Counter[str] = Counter()
+        self.episodes: dict[int, Counter[str]] = defaultdict(Counter)
+        self.malformed = 0
+        self.finished_episodes: set[int] = set()
+        self.steps_file = None
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self.steps_file = (self.out_dir / "comm_steps.jsonl").open("a", buffering=1)
+        bag = str(self.get_parameter("bag_path").value)
+        topics = [(request_topic(i), "dcc_msgs/msg/Request") for i in range(n)]
+        topics += [(reply_topic(i), "dcc_msgs/msg/Reply") for i in range(n)]
+        self.bag = BagRecorder(Path(bag), topics + [(STATUS_TOPIC, "dcc_msgs/msg/EpisodeStatus")]) if bag else None
+        qos = inbox_qos(best_effort)
+        for i in range(n):
+            req_t, rep_t = request_topic(i), reply_topic(i)
+            self.create_subscription(Request, req_t, lambda d, t=req_t: self.on_request(t, d), qos, raw=True)
+            self.create_subscription(Reply, rep_t, lambda d, t=rep_t: self.on_reply(t, d), qos, raw=True)
+        self.create_subscription(EpisodeStatus, STATUS_TOPIC, self.on_status, LATCHED_QOS, raw=True)
+        self.stats_pub = self.create_publisher(CommStats, COMM_STATS_TOPIC, EVENT_QOS)
+
+    def _counts(self, episode: int, step: int) -> StepCounts:
+        key = (episode, step)
+        if key not in self.steps:
+            self.steps[key] = StepCounts(episode, step)
+        return self.steps[key]
+
+    def _decode(self, topic: str, data: bytes, msg_type: type) -> object | None:
+        if self.bag is not None:
+            self.bag.write(topic, data)
+        try:
+            return deserialize_message(data, msg_type)
+        except Exception:  # noqa: BLE001 - any undecodable payload is just counted
+            self.malformed += 1
+            return None
+
+    def on_request(self, topic: str, data: bytes) -> None:
+        msg = self._decode(topic, data, Request)
+        if msg is None:
+            return
+        c = self._counts(msg.episode_id, msg.step)
+        c.messages += 1
+        c.bytes += len(data)
+        pair = self.pair_counts[(msg.sender_id, msg.receiver_id)]
+        pair["bytes"] += len(data)
+        if msg.requested:
+            c.requests += 1
+            c.pairs.append([msg.sender_id, msg.receiver_id])
+            pair["requests"] += 1
+        else:
+            c.declines += 1
+            pair["declines"] += 1
+
+    def on_reply(self, topic: str, data: bytes) -> None:
+        msg = self._decode(topic, data, Reply)
+        if msg is None:
+            return
+        c = self._counts(msg.episode_id, msg.step)
+        c.messages += 1
+        c.bytes += len(data)
+        c.replies += 1
+        pair = self.pair_counts[(msg.receiver_id, msg.sender_id)]  # keyed (requester, receiver)
+        pair["replies"] += 1
+        pair["bytes"] += len(data)
+
+    def on_status(self, data: bytes) -> None:
+        msg = self._decode(STATUS_TOPIC, data, EpisodeStatus)
+        if msg is None:
+            return
+        if msg.state in (EpisodeStatus.SUCCEEDED, EpisodeStatus.TIMED_OUT, EpisodeStatus.ABORTED):
+            # Give the last step's messages a moment (they travel on other topics), then close the episode.
+            self.finished_episodes.add(msg.episode_id)
+            timer = None
+
+            def close_episode() -> None:
+                self.flush(lambda key: key[0] == msg.episode_id)
+                timer.cancel()
+
+            timer = self.create_timer(0.3, close_episode)
+        else:
+            # Status of step s follows every message of step s-1; keep one step of slack for ordering.
+            self.flush(lambda key: key[0] == msg.episode_id and key[1] < int(msg.step) - 1)
+
+    def flush(self, selected=lambda key: True) -> None:  # noqa: ANN001
+        for key in sorted(k for k in self.steps if selected(k)):
+            c = self.steps.pop(key)
+            c.pairs.sort()
+            ep = self.episodes[c.episode]
+            for name in ("requests", "declines", "replies", "messages", "bytes"):
+                value = getattr(c, name)
+                self.totals[name] += value
+                ep[name] += value
+            ep["steps_seen"] += 1
+            if self.steps_file is not None:
+                self.steps_file.write(json.dumps(asdict(c)) + "\n")
+            out = CommStats(episode_id=c.episode, step=c.step, requests=c.requests, declines=c.declines,
+                            replies=c.replies, messages=c.messages, bytes=c.bytes)
+            out.requester_ids = [p[0] for p in c.pairs]
+            out.receiver_ids = [p[1] for p in c.pairs]
+            self.stats_pub.publish(out)
+
+    def close(self) -> None:
+        self.flush()
+        if self.steps_file is not None:
+            self.steps_file.close()
+        if self.bag is not None:
+            self.bag.close()
+        if self.out_dir is None:
+            return
+        with (self.out_dir / "comm_pairs.csv").open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(["requester", "receiver", "requests", "declines", "replies", "bytes"])
+            for (i, j), c in sorted(self.pair_counts.items()):
+                writer.writerow([i, j, c["requests"], c["declines"], c["replies"], c["bytes"]])
+        summary = {"totals": dict(self.totals), "malformed": self.malformed,
+                   "episodes": {str(k): dict(v) for k, v in self.episodes.items()}}
+        (self.out_dir / "monitor_summary.json").write_text(json.dumps(summary, indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=argv)
+    try:
+        node = MonitorNode()
+    except (ValueError, OSError) as err:
+        print(f"dcc_monitor: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

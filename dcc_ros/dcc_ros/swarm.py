@@ -1,0 +1,304 @@
+"""`dcc-swarm`: launch the simulator, N agent processes and the monitor; run episodes; summarise.
+
+    dcc-swarm --policy models/dcc_policy.pt --test-set data/testsets/40length_8agents_0.3density.pth.gz \
+              --case 0 --out out/demo
+    dcc-swarm --policy P --map-size 20 --agents 8 --seed 1 --comm-mode rr-n2 --agents-per-process 4 --out D
+
+Every child is a plain OS process (the PyPI ROS 2 wheels have no `ros2 launch`; `launch/swarm.launch.py`
+does the same for machines that have it) configured through ROS parameter YAML files written into
+`--out`. The simulator starts the episode only once every agent and its peers are matched. The launcher
+prints one line per step, ends every child on completion or Ctrl-C (children also die with it, through
+PR_SET_PDEATHSIG), and writes `summary.json` beside the simulator's `trace.jsonl` and the monitor's files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """preexec_fn: the child gets SIGTERM when the launcher dies, even by SIGKILL (Linux)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+    os.setpgrp()  # Ctrl-C at the terminal reaches the launcher only; it ends the children in order
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    agent_ids: list[int] = field(default_factory=list)
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+
+    def start(self, env: dict[str, str]) -> None:
+        log = self.log_path.open("a")
+        self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                     preexec_fn=_die_with_parent)
+        log.close()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def last_line(self) -> str:
+        try:
+            lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dcc-swarm", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy", required=True, help="TorchScript policy (.pt) or authors' state_dict (.pth)")
+    ap.add_argument("--test-set", help="test-set file (.pth or .pth.gz)")
+    ap.add_argument("--case", type=int, default=0, help="case index in --test-set")
+    ap.add_argument("--map-size", type=int, default=20, help="random instance: map side")
+    ap.add_argument("--agents", type=int, default=8, help="random instance: number of agents")
+    ap.add_argument("--seed", type=int, default=0, help="random instance: seed")
+    ap.add_argument("--density", type=float, default=0.3, help="random instance: obstacle density")
+    ap.add_argument("--comm-mode", choices=["dcc", "rr-n2", "none"], default=None,
+                    help="override the policy file's comm mode")
+    ap.add_argument("--agents-per-process", type=int, default=1, help="agent nodes hosted by one process")
+    ap.add_argument("--episodes", type=int, default=1)
+    ap.add_argument("--max-steps", type=int, default=0, help="0: the paper's limit for the map size")
+    ap.add_argument("--step-deadline", type=float, default=10.0, help="simulator's per-step deadline (s)")
+    ap.add_argument("--wait-timeout", type=float, default=2.0, help="agents' bounded wait per round (s)")
+    ap.add_argument("--start-timeout", type=float, default=180.0, help="give up if peers are not matched (s)")
+    ap.add_argument("--best-effort", action="store_true", help="best-effort QoS on the protocol topics")
+    ap.add_argument("--bag", action="store_true", help="record the protocol topics to OUT/bag (rosbag2)")
+    ap.add_argument("--markers", action="store_true", help="agents publish visualization_msgs/MarkerArray")
+    ap.add_argument("--respawn", action="store_true", help="restart agent processes that die")
+    ap.add_argument("--quiet", action="store_true", help="no per-step line")
+    ap.add_argument("--out", required=True, help="output directory")
+    return ap
+
+
+def instance_size(args: argparse.Namespace) -> int:
+    if args.test_set:
+        from dcc_ros.instance_source import load_instance
+
+        _, starts, _ = load_instance(args.test_set, args.case, 0, 0, 0, 0.0)
+        return len(starts)
+    return args.agents
+
+
+def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]:
+    """ROS parameter files for each kind of node (ros2 conventions: `<node>: ros__parameters: ...`)."""
+    sim = {"test_set": str(Path(args.test_set).resolve()) if args.test_set else "", "case": args.case,
+           "map_size": args.map_size, "num_agents": n, "seed": args.seed, "density": args.density,
+           "max_steps": args.max_steps, "episodes": args.episodes, "step_deadline_s": args.step_deadline,
+           "start_timeout_s": args.start_timeout, "trace_path": str(out / "trace.jsonl"),
+           "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
+           "wait_for_peers": n <= 32}
+    monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
+               "best_effort": args.best_effort}
+    agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
+              "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
+              "best_effort": args.best_effort, "publish_markers": args.markers,
+              "precreate_publishers": n <= 32}
+    files = {}
+    for name, params in (("dcc_sim", sim), ("dcc_monitor", monitor), ("/**", agents)):
+        key = "agents" if name == "/**" else name
+        files[key] = out / f"params_{key}.yaml"
+        files[key].write_text(yaml.safe_dump({name: {"ros__parameters": params}}, sort_keys=False))
+    return files
+
+
+def summarize(out: Path, started: float) -> dict:
+    episodes = []
+    results = out / "sim_results.jsonl"
+    if results.exists():
+        episodes = [json.loads(ln) for ln in results.read_text().splitlines() if ln.strip()]
+    monitor_file = out / "monitor_summary.json"
+    monitor = json.loads(monitor_file.read_text()) if monitor_file.exists() else {}
+    per_episode = monitor.get("episodes", {})
+    rows = []
+    for ep in episodes:
+        counted = per_episode.get(str(ep["episode_id"]), {})
+        times = ep["step_time_ms"] or [0.0]
+        rows.append({
+            "episode_id": ep["episode_id"], "case": ep["case"], "success": ep["success"], "steps": ep["steps"],
+            "requests": counted.get("requests", 0), "trace_requests": ep["requests"],
+            "replies": counted.get("replies", 0), "declines": counted.get("declines", 0),
+            "messages": counted.get("messages", 0), "bytes": counted.get("bytes", 0),
+            "timeouts": ep["missing_actions"] + ep["agent_timeouts"],
+            "missing_actions": ep["missing_actions"], "agent_wait_timeouts": ep["agent_timeouts"],
+            "lost_agents": ep["lost_agents"], "dropped": ep["dropped"],
+            "step_time_ms": {"median": statistics.median(times),
+                             "p95": statistics.quantiles(times, n=20)[-1] if len(times) > 1 else times[0]},
+            "start_wait_s": ep["start_wait_s"],
+        })
+    summary = dict(rows[-1]) if rows else {"success": False, "steps": 0, "requests": 0, "messages": 0,
+                                           "bytes": 0, "timeouts": 0, "lost_agents": [],
+                                           "step_time_ms": {"median": 0.0, "p95": 0.0}}
+    summary["episodes"] = rows
+    summary["wall_time_s"] = round(time.monotonic() - started, 3)
+    return summary
+
+
+class Launcher:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.out = Path(args.out)
+        self.started = time.monotonic()
+        self.children: list[Child] = []
+        self.interrupted = False
+        self.failure: str | None = None
+
+    def spawn_all(self, n: int, files: dict[str, Path], env: dict[str, str]) -> None:
+        py = sys.executable
+        logs = self.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        self.children.append(Child("dcc_monitor", [py, "-m", "dcc_ros.monitor_node", "--ros-args", "--params-file",
+                                                   str(files["dcc_monitor"])], logs / "monitor.log"))
+        k = max(1, self.args.agents_per_process)
+        for first in range(0, n, k):
+            ids = list(range(first, min(n, first + k)))
+            name = f"dcc_agents_{ids[0]}" if len(ids) > 1 else f"dcc_agent_{ids[0]}"
+            argv = [py, "-m", "dcc_ros.agent_node", "--ros-args", "-r", f"__node:=dcc_agent_host_{ids[0]}",
+                    "--params-file", str(files["agents"]), "-p", f"agent_ids:={','.join(map(str, ids))}"]
+            self.children.append(Child(name, argv, logs / f"{name}.log", agent_ids=ids))
+        self.children.append(Child("dcc_sim", [py, "-m", "dcc_ros.sim_node", "--ros-args", "--params-file",
+                                               str(files["dcc_sim"])], logs / "sim.log"))
+        for child in self.children:
+            child.start(env)
+
+    @property
+    def sim(self) -> Child:
+        return self.children[-1]
+
+    def watch(self, env: dict[str, str]) -> None:
+        """Follow the episode status until the simulator ends; report failed children."""
+        import rclpy
+        from dcc_msgs.msg import EpisodeStatus
+        from rclpy.signals import SignalHandlerOptions
+
+        from dcc_ros.common import LATCHED_QOS, STATUS_TOPIC
+
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("dcc_swarm_launcher", start_parameter_services=False)
+        last = {"step": -1}
+
+        def on_status(msg: EpisodeStatus) -> None:
+            if self.args.quiet or msg.step == last["step"] or msg.state == EpisodeStatus.STARTING:
+                return
+            last["step"] = msg.step
+            extra = f" | lost {list(msg.lost_ids)}" if len(msg.lost_ids) else ""
+            print(f"step {msg.step:4d} | on goal {msg.agents_on_goal:3d}/{msg.num_agents} | "
+                  f"requests {msg.requests:4d}{extra}", flush=True)
+
+        node.create_subscription(EpisodeStatus, STATUS_TOPIC, on_status, LATCHED_QOS)
+        try:
+            while not self.interrupted:
+                rclpy.spin_once(node, timeout_sec=0.1)
+                if not self.sim.alive():
+                    if self.sim.proc is not None and self.sim.proc.returncode != 0:
+                        self.failure = (f"child dcc_sim failed (exit {self.sim.proc.returncode}): "
+                                        f"{self.sim.last_line()}")
+                    break
+                for child in self.children[:-1]:
+                    if child.alive() or child.proc is None:
+                        continue
+                    code = child.proc.returncode
+                    if self.args.respawn and child.agent_ids and code != 2:
+                        child.restarts += 1
+                        print(f"respawning {child.name} (exit {code}, restart {child.restarts})", flush=True)
+                        child.start(env)
+                        continue
+                    if code == 2 or not child.agent_ids:
+                        # Exit 2 = refused its parameters at start: the swarm cannot run.
+                        self.failure = f"child {child.name} failed (exit {code}): {child.last_line()}"
+                        return
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown()
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        # The monitor last, so it counts every message the agents still send.
+        order = [c for c in self.children if c.agent_ids] + [c for c in self.children if not c.agent_ids]
+        for batch in (order[:-2], order[-2:]):
+            for child in batch:
+                if child.alive():
+                    child.proc.send_signal(signal.SIGINT)
+            deadline = time.monotonic() + grace_s
+            for child in batch:
+                if child.proc is None:
+                    continue
+                try:
+                    child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    child.proc.kill()
+                    child.proc.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not Path(args.policy).is_file():
+        print(f"dcc-swarm: policy file {args.policy} does not exist", file=sys.stderr)
+        return 2
+    if args.test_set and not Path(args.test_set).is_file():
+        print(f"dcc-swarm: test set {args.test_set} does not exist", file=sys.stderr)
+        return 2
+    if args.agents_per_process < 1 or args.agents < 1 or args.episodes < 1:
+        print("dcc-swarm: --agents, --agents-per-process and --episodes must be >= 1", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("trace.jsonl", "sim_results.jsonl", "comm_steps.jsonl", "summary.json", "monitor_summary.json"):
+        (out / stale).unlink(missing_ok=True)
+    try:
+        n = instance_size(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"dcc-swarm: {err}", file=sys.stderr)
+        return 2
+    files = write_params(out, args, n)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    launcher = Launcher(args)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        launcher.interrupted = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    print(f"dcc-swarm: {n} agents in {-(-n // args.agents_per_process)} processes; logs in {out / 'logs'}",
+          flush=True)
+    launcher.spawn_all(n, files, env)
+    try:
+        launcher.watch(env)
+    finally:
+        time.sleep(0.5)  # the monitor's last step closes 0.3 s after the final status
+        launcher.stop_all()
+    summary = summarize(out, launcher.started)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if launcher.failure:
+        print(f"dcc-swarm: {launcher.failure}", file=sys.stderr)
+        return 1
+    if launcher.interrupted:
+        print("dcc-swarm: interrupted; every child stopped; partial results in " + str(out), file=sys.stderr)
+        return 130
+    print(f"dcc-swarm: {'success' if summary['success'] else 'failure'} in {summary['steps']} steps, "
+          f"{summary['requests']} requests, {summary['messages']} messages, {summary['bytes']} bytes, "
+          f"step time median {summary['step_time_ms']['median']:.1f} ms -> {out / 'summary.json'}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
