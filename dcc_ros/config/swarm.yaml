@@ -1,0 +1,22 @@
+# Example parameter file (ros2 conventions). `dcc-swarm` writes its own per run into --out.
+dcc_sim:
+  ros__parameters:
+    map_size: 20
+    num_agents: 8
+    seed: 0
+    density: 0.3
+    max_steps: 0          # 0: 256 up to 40x40, 386 beyond (the paper's limits)
+    step_deadline_s: 10.0
+    lost_after_steps: 2
+    resolution: 1.0       # metres per cell of the OccupancyGrid
+dcc_monitor:
+  ros__parameters:
+    num_agents: 8
+    out_dir: out/monitor
+/**:
+  ros__parameters:
+    policy: models/dcc_policy.pt
+    num_agents: 8
+    comm_mode: ""         # empty: the mode recorded in the policy file
+    request_timeout_s: 2.0
+    reply_timeout_s: 2.0
