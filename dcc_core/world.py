@@ -1,0 +1,299 @@
+"""The classical MAPF grid world of the authors' implementation (DHC/DCC), numpy-vectorized.
+
+Rules (``shared/notes/dcc-reference-facts.md``): all agents move at once; conflicts are resolved by
+``resolve_moves`` in the order of the reference implementation; observations are (6, 9, 9) boolean
+windows (other agents, obstacles, four DHC heuristic channels) with off-map cells 0 in every channel.
+
+``resolve_moves`` and ``fov_neighbors`` are pure functions of positions and actions so that a ROS
+simulator or a real-robot pose source can drive the same rules without a ``MAPFWorld``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy import ndimage
+
+from dcc_core.grid import (
+    ACTIONS,
+    FOV_RADIUS,
+    FOV_SIZE,
+    NUM_ACTIONS,
+    OBS_CHANNELS,
+    STAY,
+    UNREACHABLE,
+    distance_maps,
+)
+
+# Observation channels are stored as bits of one uint8 per cell, so one gather serves all six channels.
+_AGENT_BIT = np.uint8(1 << 0)
+_OBSTACLE_BIT = np.uint8(1 << 1)
+_HEURISTIC_SHIFT = 2  # channels 2..5 = up, down, left, right
+_CHANNEL_SHIFTS = np.arange(OBS_CHANNELS, dtype=np.uint8).reshape(1, OBS_CHANNELS, 1, 1)
+
+MAX_STEPS_SMALL = 256  # maps up to 40x40 (the paper's test setting)
+MAX_STEPS_LARGE = 386  # larger maps (80x80 in the paper)
+
+
+def default_max_steps(map_size: int) -> int:
+    """Episode limit of the paper's test setting: 256 steps up to 40x40, 386 beyond."""
+    return MAX_STEPS_SMALL if map_size <= 40 else MAX_STEPS_LARGE
+
+
+@dataclass(frozen=True)
+class Rewards:
+    """Reward table of DHC/DCC. ``finish`` replaces every agent's reward on the finishing step."""
+
+    move: float = -0.075
+    stay_on_goal: float = 0.0
+    stay_off_goal: float = -0.075
+    collision: float = -0.5
+    finish: float = 3.0
+
+
+@dataclass(frozen=True)
+class StepResult:
+    rewards: np.ndarray  # float32 (n,)
+    done: bool  # all agents stand on their goals after this step
+    collided: np.ndarray  # bool (n,): the agent's move was undone
+
+
+def resolve_moves(
+    grid: np.ndarray, positions: np.ndarray, actions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Apply one simultaneous step of ``actions`` and resolve conflicts; pure function.
+
+    Order (the reference implementation's): staying agents are fixed; moves off the map or into an
+    obstacle are undone; movers that would swap cells are both undone; then, repeatedly, for every cell
+    claimed by several agents: if an agent already fixed there (staying or undone) claims it, every
+    mover claiming it is undone, otherwise the mover with the lowest index keeps it and the others are
+    undone. Following into a vacated cell and rotation cycles of three or more are allowed.
+
+    Returns ``(new_positions int64 (n, 2), collided bool (n,))``; ``collided`` marks undone moves.
+    """
+    positions = np.asarray(positions, dtype=np.int64)
+    actions = np.asarray(actions, dtype=np.int64)
+    num_agents = len(positions)
+    if positions.shape != (num_agents, 2) or actions.shape != (num_agents,):
+        raise ValueError(
+            f"positions must be (n, 2) and actions (n,), got {positions.shape} and {actions.shape}"
+        )
+    if num_agents and (actions.min() < 0 or actions.max() >= NUM_ACTIONS):
+        raise ValueError(f"actions must lie in 0..{NUM_ACTIONS - 1}, got {actions.tolist()}")
+    rows, cols = grid.shape
+    agent_ids = np.arange(num_agents)
+
+    moving = actions != STAY
+    target = positions + ACTIONS[actions]
+    inside = (target[:, 0] >= 0) & (target[:, 0] < rows) & (target[:, 1] >= 0) & (target[:, 1] < cols)
+    # Clipping keeps the obstacle lookup in range; off-map targets are rejected by ``inside`` anyway.
+    target_x = np.clip(target[:, 0], 0, rows - 1)
+    target_y = np.clip(target[:, 1], 0, cols - 1)
+    collided = moving & (~inside | (grid[target_x, target_y] != 0))
+    moving &= ~collided
+
+    current_cell = positions[:, 0] * cols + positions[:, 1]
+    target_cell = target_x * cols + target_y
+    # Swaps: the agent in my target cell moves into my cell. Undone agents stay put, so undoing a swap
+    # never creates a new one and a single pass settles rule 3.
+    occupant = np.full(rows * cols, -1, dtype=np.int64)
+    occupant[current_cell] = agent_ids
+    other = occupant[target_cell]
+    other_safe = np.maximum(other, 0)
+    swapping = moving & (other >= 0) & moving[other_safe] & (target_cell[other_safe] == current_cell)
+    collided |= swapping
+    moving &= ~swapping
+
+    # Shared cells. Whether a cell ends up claimed by a fixed agent does not depend on the order cells
+    # are settled in, so settling all shared cells at once per round matches the reference's one-by-one loop.
+    next_cell = np.where(moving, target_cell, current_cell)
+    while True:
+        claims = np.bincount(next_cell, minlength=rows * cols)
+        shared = moving & (claims[next_cell] > 1)
+        if not shared.any():
+            break
+        fixed_claim = np.zeros(rows * cols, dtype=bool)
+        fixed_claim[next_cell[~moving]] = True
+        lowest_mover = np.full(rows * cols, num_agents, dtype=np.int64)
+        np.minimum.at(lowest_mover, next_cell[moving], agent_ids[moving])
+        undone = shared & (fixed_claim[next_cell] | (lowest_mover[next_cell] != agent_ids))
+        collided |= undone
+        moving &= ~undone
+        next_cell[undone] = current_cell[undone]
+
+    new_positions = np.where(moving[:, None], target, positions)
+    return new_positions, collided
+
+
+def fov_neighbors(positions: np.ndarray, radius: int = FOV_RADIUS) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For each agent i: (ids of j != i with max(|dx|, |dy|) <= radius, ascending; offsets pos_j - pos_i)."""
+    positions = np.asarray(positions, dtype=np.int64)
+    offsets = positions[None, :, :] - positions[:, None, :]  # offsets[i, j] = pos_j - pos_i
+    in_view = np.abs(offsets).max(axis=2) <= radius
+    np.fill_diagonal(in_view, False)
+    result = []
+    for i in range(len(positions)):
+        ids = np.flatnonzero(in_view[i])
+        result.append((ids, offsets[i, ids]))
+    return result
+
+
+def instance_problem(
+    grid: np.ndarray, starts: np.ndarray, goals: np.ndarray, all_cells_distinct: bool
+) -> str | None:
+    """Describe what makes ``(grid, starts, goals)`` an invalid instance, or None if it is valid.
+
+    ``all_cells_distinct`` also forbids a goal on another agent's start (the generator's guarantee).
+    """
+    if grid.ndim != 2 or grid.shape[0] == 0 or grid.shape[1] == 0:
+        return f"map must be a non-empty 2-D array, got shape {grid.shape}"
+    if not np.isin(grid, (0, 1)).all():
+        return "map values must be 0 (free) or 1 (obstacle)"
+    num_agents = len(starts)
+    if starts.ndim != 2 or starts.shape[1:] != (2,) or num_agents == 0:
+        return f"starts must have shape (n, 2) with n >= 1, got {starts.shape}"
+    if goals.shape != starts.shape:
+        return f"goals must have the shape of starts {starts.shape}, got {goals.shape}"
+    for name, cells in (("start", starts), ("goal", goals)):
+        off_map = (cells < 0).any(axis=1) | (cells[:, 0] >= grid.shape[0]) | (cells[:, 1] >= grid.shape[1])
+        if off_map.any():
+            i = int(np.flatnonzero(off_map)[0])
+            return f"{name} of agent {i} {cells[i].tolist()} is off the {grid.shape[0]}x{grid.shape[1]} map"
+        on_obstacle = grid[cells[:, 0], cells[:, 1]] != 0
+        if on_obstacle.any():
+            i = int(np.flatnonzero(on_obstacle)[0])
+            return f"{name} of agent {i} {cells[i].tolist()} is on an obstacle"
+    groups = [("starts", starts), ("goals", goals)]
+    if all_cells_distinct:
+        groups.append(("starts and goals", np.concatenate([starts, goals])))
+    for name, cells in groups:
+        unique, counts = np.unique(cells, axis=0, return_counts=True)
+        if (counts > 1).any():
+            return f"{name} share cell {unique[np.argmax(counts > 1)].tolist()}"
+    # 4-connected components (ndimage.label's default structure) decide reachability in O(m^2).
+    component, _ = ndimage.label(grid == 0)
+    unreachable = component[starts[:, 0], starts[:, 1]] != component[goals[:, 0], goals[:, 1]]
+    if unreachable.any():
+        i = int(np.flatnonzero(unreachable)[0])
+        return f"goal {goals[i].tolist()} of agent {i} is unreachable from its start {starts[i].tolist()}"
+    return None
+
+
+class MAPFWorld:
+    """One MAPF episode: positions, goals, conflict resolution, rewards and observations.
+
+    Everything static (BFS distances, heuristic channels, obstacle channel) is computed and padded once
+    here, so ``observe`` is a single windowed gather.
+    """
+
+    def __init__(
+        self,
+        grid: np.ndarray,
+        starts: np.ndarray,
+        goals: np.ndarray,
+        max_steps: int | None = None,
+        rewards: Rewards | None = None,
+    ) -> None:
+        grid = np.asarray(grid, dtype=np.int64)
+        starts = np.asarray(starts, dtype=np.int64)
+        goals = np.asarray(goals, dtype=np.int64)
+        problem = instance_problem(grid, starts, goals, all_cells_distinct=False)
+        if problem is not None:
+            raise ValueError(f"invalid MAPF instance: {problem}")
+        self.grid = grid
+        self.goals = goals
+        self.positions = starts.copy()
+        self.max_steps = default_max_steps(max(grid.shape)) if max_steps is None else int(max_steps)
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        self.rewards = Rewards() if rewards is None else rewards
+        self.num_agents = len(starts)
+        self.last_actions = np.full(self.num_agents, -1, dtype=np.int64)
+        self.t = 0
+        self.done = bool(self.on_goal().all())
+
+        self.goal_distances = distance_maps(grid, goals)  # int32 (n, rows, cols)
+        self._build_static_channels()
+
+    def _build_static_channels(self) -> None:
+        rows, cols = self.grid.shape
+        dist = self.goal_distances
+        # Padding with UNREACHABLE makes off-map neighbours never "lower the distance".
+        padded_dist = np.pad(dist, ((0, 0), (1, 1), (1, 1)), constant_values=UNREACHABLE)
+        neighbour_dist = (
+            padded_dist[:, :-2, 1:-1],  # up    (x - 1)
+            padded_dist[:, 2:, 1:-1],  # down  (x + 1)
+            padded_dist[:, 1:-1, :-2],  # left  (y - 1)
+            padded_dist[:, 1:-1, 2:],  # right (y + 1)
+        )
+        free = self.grid == 0
+        packed = np.where(free, np.uint8(0), _OBSTACLE_BIT)[None].repeat(self.num_agents, axis=0)
+        for direction, nd in enumerate(neighbour_dist):
+            lowers = (nd < dist) & free
+            packed |= lowers.astype(np.uint8) << np.uint8(_HEURISTIC_SHIFT + direction)
+        # Off-map cells are 0 in every channel (the obstacle channel included), hence zero padding.
+        r = FOV_RADIUS
+        self._static = np.pad(packed, ((0, 0), (r, r), (r, r)))
+        self._static_windows = sliding_window_view(self._static, (FOV_SIZE, FOV_SIZE), axis=(1, 2))
+        self._agent_layer = np.zeros((rows + 2 * r, cols + 2 * r), dtype=np.uint8)
+        self._agent_windows = sliding_window_view(self._agent_layer, (FOV_SIZE, FOV_SIZE))
+        self._agent_ids = np.arange(self.num_agents)
+
+    def heuristic_channels(self) -> np.ndarray:
+        """The four DHC heuristic channels on the whole map: bool (n, 4, rows, cols)."""
+        r = FOV_RADIUS
+        packed = self._static[:, r:-r, r:-r]
+        shifts = np.arange(_HEURISTIC_SHIFT, _HEURISTIC_SHIFT + 4, dtype=np.uint8).reshape(1, 4, 1, 1)
+        return ((packed[:, None] >> shifts) & 1).astype(bool)
+
+    def on_goal(self) -> np.ndarray:
+        return (self.positions == self.goals).all(axis=1)
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return (obs bool (n, 6, 9, 9), previous action one-hot float32 (n, 5), zeros before step 1)."""
+        r = FOV_RADIUS
+        x, y = self.positions[:, 0], self.positions[:, 1]
+        self._agent_layer.fill(0)
+        self._agent_layer[x + r, y + r] = _AGENT_BIT
+        window = self._static_windows[self._agent_ids, x, y] | self._agent_windows[x, y]
+        window[:, r, r] &= ~_AGENT_BIT  # the agent itself is not an "other agent"
+        # 0/1 uint8 reinterpreted as bool: no extra copy.
+        obs = ((window[:, None] >> _CHANNEL_SHIFTS) & 1).view(bool)
+        last_onehot = np.zeros((self.num_agents, NUM_ACTIONS), dtype=np.float32)
+        acted = self.last_actions >= 0
+        last_onehot[acted, self.last_actions[acted]] = 1.0
+        return obs, last_onehot
+
+    def fov_neighbors(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return fov_neighbors(self.positions)
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        if self.done:
+            raise RuntimeError("step() called on a finished episode (all agents are on their goals)")
+        actions = np.asarray(actions, dtype=np.int64)
+        new_positions, collided = resolve_moves(self.grid, self.positions, actions)
+        stays = actions == STAY
+        table = self.rewards
+        stay_reward = np.where(self.on_goal(), table.stay_on_goal, table.stay_off_goal)
+        rewards = np.where(stays, stay_reward, table.move)
+        rewards = np.where(collided, table.collision, rewards).astype(np.float32)
+        self.positions = new_positions
+        self.last_actions = actions.copy()
+        self.t += 1
+        self.done = bool(self.on_goal().all())
+        if self.done:
+            rewards[:] = table.finish
+        return StepResult(rewards=rewards, done=self.done, collided=collided)
+
+    def set_positions(self, positions: np.ndarray) -> None:
+        """Overwrite the positions (external pose source); they must be distinct free cells on the map."""
+        positions = np.asarray(positions, dtype=np.int64)
+        if positions.shape != self.positions.shape:
+            raise ValueError(f"positions must have shape {self.positions.shape}, got {positions.shape}")
+        problem = instance_problem(self.grid, positions, self.goals, all_cells_distinct=False)
+        if problem is not None:
+            raise ValueError(f"invalid positions: {problem.replace('start', 'position')}")
+        self.positions = positions.copy()
+        self.done = bool(self.on_goal().all())
