@@ -19,6 +19,10 @@ TRAIN_DENSITY_TRIANGULAR = (0.0, 0.33, 0.5)  # (left, mode, right)
 MAX_MAP_ATTEMPTS = 100
 
 
+class NoRoomError(ValueError):
+    """The map's components of >= 2 free cells cannot take all the agents' starts and goals."""
+
+
 def sample_density(rng: np.random.Generator) -> float:
     """Obstacle density of a training map: triangular(0, 0.33, 0.5)."""
     left, mode, right = TRAIN_DENSITY_TRIANGULAR
@@ -46,18 +50,23 @@ def random_instance(
     for _ in range(MAX_MAP_ATTEMPTS):
         map_density = sample_density(rng) if density is None else density
         grid = (rng.random((map_size, map_size)) < map_density).astype(np.int64)
-        placed = _place_agents(rng, grid, num_agents)
-        if placed is not None:
-            return grid, placed[0], placed[1]
+        try:
+            starts, goals = place_agents(rng, grid, num_agents)
+        except NoRoomError:
+            continue
+        return grid, starts, goals
     raise ValueError(
         f"no {map_size}x{map_size} map with density {density} had room for {num_agents} agents "
         f"in {MAX_MAP_ATTEMPTS} attempts"
     )
 
 
-def _place_agents(
-    rng: np.random.Generator, grid: np.ndarray, num_agents: int
-) -> tuple[np.ndarray, np.ndarray] | None:
+def place_agents(rng: np.random.Generator, grid: np.ndarray, num_agents: int) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and goals (int64 (n, 2)) on a given map, drawn as the reference does.
+
+    Agent by agent: a component with probability proportional to its remaining free cells (among
+    those with >= 2 left), then a start and a goal uniformly from it. Raises ``NoRoomError``.
+    """
     labels, num_components = ndimage.label(grid == 0)  # 4-connected free components
     flat_labels = labels.ravel()
     free_cells = np.flatnonzero(flat_labels)
@@ -75,7 +84,7 @@ def _place_agents(
         room = np.where(remaining >= 2, remaining, 0)
         total = room.sum()
         if total == 0:
-            return None
+            raise NoRoomError(f"no room for agent {i} of {num_agents}: no component has 2 free cells left")
         component = rng.choice(num_components, p=room / total)
         first = component_start[component] + taken[component]
         cells[i] = shuffled[first : first + 2]

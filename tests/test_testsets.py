@@ -1,0 +1,207 @@
+"""Tests of dcc_core.testsets: format round trip, every malformed-file rejection, the CLI, committed data."""
+
+from __future__ import annotations
+
+import gzip
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dcc_core import testsets
+from dcc_core.instances import random_instance
+
+DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "testsets"
+PROJECT_SETS = [(40, n) for n in (4, 8, 16, 32, 64)] + [(80, n) for n in (4, 8, 16, 32, 64, 128)]
+
+
+def small_cases(count: int = 5, size: int = 10, agents: int = 3, seed: int = 0) -> list:
+    rng = np.random.default_rng(seed)
+    return [random_instance(rng, size, agents, 0.3) for _ in range(count)]
+
+
+def write_pickle(path: Path, obj: object, protocol: int = 4) -> Path:
+    path.write_bytes(pickle.dumps(obj, protocol=protocol))
+    return path
+
+
+def assert_same_cases(a: list, b: list) -> None:
+    assert len(a) == len(b)
+    for case_a, case_b in zip(a, b, strict=True):
+        for x, y in zip(case_a, case_b, strict=True):
+            assert y.dtype == np.int64
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("name", ["10length_3agents_0.3density.pth", "10length_3agents_0.3density.pth.gz"])
+def test_round_trip(tmp_path: Path, name: str) -> None:
+    cases = small_cases()
+    path = testsets.save(tmp_path / name, cases)
+    assert (path.read_bytes()[:2] == testsets.GZIP_MAGIC) == name.endswith(".gz")
+    assert_same_cases(cases, testsets.load(path))
+
+
+def test_gzip_bytes_are_reproducible(tmp_path: Path) -> None:
+    cases = small_cases()
+    a = testsets.save(tmp_path / "a.pth.gz", cases).read_bytes()
+    b = testsets.save(tmp_path / "b.pth.gz", cases).read_bytes()
+    assert a == b
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_reads_a_plain_pickle_like_the_published_files(tmp_path: Path, protocol: int) -> None:
+    # The authors wrote a list of tuples with pickle.dump; any protocol must load, as must other int dtypes.
+    cases = small_cases()
+    as_int32 = [tuple(a.astype(np.int32) for a in case) for case in cases]
+    path = write_pickle(tmp_path / "40length_3agents_0.3density.pth", as_int32, protocol)
+    assert_same_cases(cases, testsets.load(path))
+
+
+def test_filename_pattern() -> None:
+    assert testsets.testset_filename(40, 16, 0.3) == "40length_16agents_0.3density.pth"
+    assert testsets.testset_filename(80, 128, 0.3, compressed=True) == "80length_128agents_0.3density.pth.gz"
+    assert testsets.parse_testset_filename("x/40length_16agents_0.3density.pth.gz") == (40, 16, 0.3)
+    assert testsets.parse_testset_filename("cases.pth") is None
+
+
+def _bad(cases: list, index: int, fn) -> list:
+    cases = [list(case) for case in cases]
+    cases[index] = fn(*cases[index])
+    return cases
+
+
+def _start_on_obstacle(grid, starts, goals):
+    grid = grid.copy()
+    grid[tuple(starts[1])] = 1
+    return grid, starts, goals
+
+
+def _goal_off_map(grid, starts, goals):
+    goals = goals.copy()
+    goals[2] = [grid.shape[0], 0]
+    return grid, starts, goals
+
+
+def _negative_start(grid, starts, goals):
+    starts = starts.copy()
+    starts[0] = [-1, 0]
+    return grid, starts, goals
+
+
+def _duplicate_starts(grid, starts, goals):
+    starts = starts.copy()
+    starts[1] = starts[0]
+    return grid, starts, goals
+
+
+def _goal_on_other_start(grid, starts, goals):
+    goals = goals.copy()
+    goals[0] = starts[1]
+    return grid, starts, goals
+
+
+def _unreachable_goal(grid, starts, goals):
+    # A wall down column 5: agent 0 starts left of it, its goal is right of it.
+    grid = np.zeros_like(grid)
+    grid[:, 5] = 1
+    return grid, np.array([[0, 0], [1, 0], [2, 0]]), np.array([[0, 9], [1, 1], [2, 1]])
+
+
+MALFORMED = [
+    ("non-square map", lambda g, s, t: (g[:, :-1], s, t), "map must be square"),
+    ("3-D map", lambda g, s, t: (g[None], s, t), "map must be square"),
+    ("starts (n, 3)", lambda g, s, t: (g, np.concatenate([s, s[:, :1]], axis=1), t), "starts must have shape"),
+    ("goals shape", lambda g, s, t: (g, s, t[:-1]), "goals must have the shape of starts"),
+    ("float map", lambda g, s, t: (g.astype(float), s, t), "map must hold integers"),
+    ("map values", lambda g, s, t: (g * 2, s, t), "map values must be 0"),
+    ("start on obstacle", _start_on_obstacle, "start of agent 1 .* is on an obstacle"),
+    ("goal off map", _goal_off_map, "goal of agent 2 .* is off the 10x10 map"),
+    ("negative start", _negative_start, "start of agent 0 .* is off the"),
+    ("duplicate starts", _duplicate_starts, "starts share cell"),
+    ("goal on another start", _goal_on_other_start, "starts and goals share cell"),
+    ("unreachable goal", _unreachable_goal, "goal .* of agent 0 is unreachable"),
+    ("not a triple", lambda g, s, t: (g, s), "must be a .map, starts, goals. triple"),
+]
+
+
+@pytest.mark.parametrize(("label", "corrupt", "message"), MALFORMED, ids=[m[0] for m in MALFORMED])
+def test_malformed_case_is_rejected_naming_case_and_problem(
+    tmp_path: Path, label: str, corrupt, message: str
+) -> None:
+    cases = small_cases(seed=1)
+    bad = _bad(cases, 3, corrupt)
+    path = write_pickle(tmp_path / "bad.pth", [tuple(c) for c in bad])
+    with pytest.raises(ValueError, match=f"bad.pth: case 3: {message}"):
+        testsets.load(path)
+    with pytest.raises(ValueError, match=f"case 3: {message}"):
+        testsets.save(tmp_path / "out.pth", bad)
+
+
+def test_cases_of_different_settings_are_rejected(tmp_path: Path) -> None:
+    cases = small_cases(3) + small_cases(1, agents=4)
+    with pytest.raises(ValueError, match=r"case 3: map \(10, 10\) and starts \(4, 2\) differ from case 0"):
+        testsets.load(write_pickle(tmp_path / "mixed.pth", cases))
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        (pickle.dumps({"not": "a list"}), "non-empty list"),
+        (pickle.dumps([]), "non-empty list"),
+        (b"this is not a pickle", "not a pickled test set"),
+        (gzip.compress(b"\x80\x04garbage"), "not a pickled test set"),
+        (b"\x1f\x8b truncated gzip", "not a pickled test set"),
+        # A pickle that would call os.system: refused before anything runs.
+        (pickle.dumps(os.system), "forbidden object"),
+    ],
+)
+def test_non_test_set_files_are_rejected(tmp_path: Path, payload: bytes, message: str) -> None:
+    path = tmp_path / "junk.pth"
+    path.write_bytes(payload)
+    with pytest.raises(ValueError, match=message):
+        testsets.load(path)
+
+
+def test_missing_file_names_the_path(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        testsets.load(tmp_path / "nope.pth")
+
+
+def test_cli_generate_is_reproducible_and_check_reads_it(tmp_path: Path, capsys) -> None:
+    args = ["generate", "--map-size", "12", "--agents", "2", "3", "--cases", "4", "--seed", "5", "--gzip"]
+    assert testsets.main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert testsets.main(args + ["--out", str(tmp_path / "b")]) == 0
+    assert testsets.main(args[:-3] + ["--seed", "6", "--gzip", "--out", str(tmp_path / "c")]) == 0
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == ["12length_2agents_0.3density.pth.gz", "12length_3agents_0.3density.pth.gz"]
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+        assert (tmp_path / "a" / name).read_bytes() != (tmp_path / "c" / name).read_bytes()
+    cases = testsets.load(tmp_path / "a" / names[1])
+    assert len(cases) == 4 and cases[0][0].shape == (12, 12) and cases[0][1].shape == (3, 2)
+    capsys.readouterr()
+    assert testsets.main(["check", str(tmp_path / "a" / names[0])]) == 0
+    assert "4 cases, 12x12, 2 agents" in capsys.readouterr().out
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"junk")
+    for args in (["check", str(tmp_path / "missing.pth")], ["check", str(junk)]):
+        assert testsets.main(args) == 1
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize(("size", "agents"), PROJECT_SETS)
+def test_committed_project_sets(size: int, agents: int) -> None:
+    path = DATA_DIR / testsets.testset_filename(size, agents, 0.3, compressed=True)
+    cases = testsets.load(path)
+    assert len(cases) == 200
+    assert all(c[0].shape == (size, size) and c[1].shape == (agents, 2) for c in cases)
+    assert abs(np.mean([c[0].mean() for c in cases]) - 0.3) < 0.01
+    # Regenerating from the documented seed gives the committed cases (first few, to keep this fast).
+    regenerated = testsets.generate(size, agents, 0.3, 3, seed=testsets.PROJECT_SEED)
+    assert_same_cases(regenerated, cases[:3])
