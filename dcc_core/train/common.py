@@ -1,0 +1,296 @@
+"""What every trainer shares: the vectorised collector, the replayed-mask unroll, checkpoints and logs.
+
+Only one place per concept: the collector is the actors' loop (Ape-X actors run it with one env), the
+unroll is the learners' forward pass, and ``replay.py`` holds storage, chunking and n-step targets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcc_core.expert import expert_actions
+from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
+from dcc_core.instances import Curriculum, Setting, random_instance
+from dcc_core.model import DCCNet
+from dcc_core.train.replay import Chunk, EpisodeRecorder, SequenceBatch, last_action_onehot
+from dcc_core.world import MAPFWorld
+
+# ---- the learner's forward pass over replayed windows -------------------------------------------------
+
+
+@dataclass
+class TensorBatch:
+    """``SequenceBatch`` as torch tensors on the learner's device."""
+
+    obs: torch.Tensor
+    last_act: torch.Tensor
+    positions: torch.Tensor
+    requests: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    labels: torch.Tensor
+    done: torch.Tensor
+    valid: torch.Tensor
+    learn: torch.Tensor
+    start: torch.Tensor
+    hidden0: torch.Tensor
+    agent_mask: torch.Tensor
+    weights: torch.Tensor
+    burn_in: int
+
+
+def to_tensors(batch: SequenceBatch, device: torch.device | str = "cpu") -> TensorBatch:
+    kwargs = {f.name: getattr(batch, f.name) for f in dataclasses.fields(TensorBatch)}
+    return TensorBatch(**{k: (torch.as_tensor(v, device=device) if isinstance(v, np.ndarray) else v)
+                          for k, v in kwargs.items()})
+
+
+def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:
+    """Q values (B, W, n, 5) of every window step, with the actor's request masks replayed.
+
+    The encoder runs once over all real (step, agent) rows; the burn-in steps (the first ``burn_in``
+    window positions) run without gradient, and an item's recurrent state is loaded from its stored
+    hidden state at its own start position (shorter burn-in near an episode's start).
+    """
+    bsz, width, n = batch.valid.shape[0], batch.valid.shape[1], batch.agent_mask.shape[1]
+    dtype = net.state.weight.dtype
+    rows = batch.valid[:, :, None] & batch.agent_mask[:, None, :]  # (B, W, n)
+    latent = torch.zeros(bsz, width, n, net.hidden_size + NUM_ACTIONS, dtype=dtype, device=rows.device)
+    onehot = last_action_onehot(batch.last_act).to(dtype)
+    split = batch.burn_in
+    for lo, hi, grad in ((0, split, False), (split, width, True)):
+        part = torch.zeros_like(rows)
+        part[:, lo:hi] = rows[:, lo:hi]
+        if not bool(part.any()):
+            continue
+        with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
+            enc = net.encode(batch.obs[part].to(dtype).reshape(-1, *OBS_SHAPE), onehot[part])
+        latent = latent.index_put((part,), enc) if grad else latent.index_put((part,), enc.detach())
+    hidden0 = batch.hidden0.reshape(bsz * n, -1).to(dtype)
+    h = torch.zeros_like(hidden0)
+    real = rows.reshape(bsz, width * n)
+    qs = []
+    for w in range(width):
+        with torch.set_grad_enabled(w >= split and torch.is_grad_enabled()):
+            load = batch.start[:, w].repeat_interleave(n).unsqueeze(1)
+            h = torch.where(load, hidden0, h)
+            e = net.recurrent(latent[:, w].reshape(bsz * n, -1), h)
+            e2 = net.communicate(e, batch.positions[:, w], batch.requests[:, w])
+            keep = real[:, w * n:(w + 1) * n].reshape(bsz * n, 1)
+            h = torch.where(keep, e2, h)
+            qs.append(net.q_values(h).view(bsz, n, NUM_ACTIONS))
+        if w == split - 1:
+            h = h.detach()
+    return torch.stack(qs, dim=1)
+
+
+# ---- the actors' loop ----------------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeStat:
+    setting: Setting
+    success: bool
+    steps: int
+    agent0_return: float
+
+
+@dataclass
+class _EnvSlot:
+    world: MAPFWorld
+    setting: Setting
+    hidden: torch.Tensor
+    recorder: EpisodeRecorder
+    expert_priority: np.ndarray
+    agent0_return: float = 0.0
+
+
+@dataclass
+class CollectorConfig:
+    num_envs: int
+    chunk_len: int
+    burn_in: int
+    n_step: int
+    comm_mode: str = "dcc"
+    label_with_expert: bool = False
+    explore_agent0_only: bool = False
+    episode_limit: int | None = None  # None = the world's default (256 up to 40x40)
+    frontier_prob: float = 0.0  # chance to draw among the newest quarter of unlocked settings
+
+
+@dataclass
+class Collector:
+    """``num_envs`` episodes stepped together: one batched network call per step for all of them.
+
+    Action choice per env step: with probability ``expert_prob`` the expert's joint action (DAgger's
+    mixture), else the network's greedy action with epsilon-random replacement (agent 0 only, or each
+    agent). Every visited state is labelled with the expert's action when ``label_with_expert``.
+    """
+
+    config: CollectorConfig
+    curriculum: Curriculum
+    rng: np.random.Generator
+    slots: list[_EnvSlot] = field(default_factory=list)
+    env_steps: int = 0
+
+    def _new_slot(self) -> _EnvSlot:
+        settings = self.curriculum.settings
+        if self.config.frontier_prob > 0 and self.rng.random() < self.config.frontier_prob:
+            # Unlock order is the list order, so the tail is the curriculum's frontier.
+            newest = settings[-max(1, len(settings) // 4):]
+            setting = newest[int(self.rng.integers(len(newest)))]
+        else:
+            setting = self.curriculum.sample(self.rng)
+        agents, size = setting
+        grid, starts, goals = random_instance(self.rng, size, agents)
+        world = MAPFWorld(grid, starts, goals, max_steps=self.config.episode_limit)
+        dist = world.goal_distances[np.arange(agents), starts[:, 0], starts[:, 1]]
+        # PIBT's documented priorities without history: distance to goal / number of free cells.
+        prio = dist.astype(np.float64) / max(int((grid == 0).sum()), 1)
+        return _EnvSlot(world, setting, torch.zeros(agents, 256),
+                        EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), prio)
+
+    @torch.no_grad()
+    def step(self, net: DCCNet, expert_prob: float = 0.0, epsilons: np.ndarray | float = 0.0
+             ) -> tuple[list[Chunk], list[EpisodeStat]]:
+        """Advance every env one step; return the finished chunks and episodes."""
+        while len(self.slots) < self.config.num_envs:
+            self.slots.append(self._new_slot())
+        num_envs = len(self.slots)
+        eps = np.broadcast_to(np.asarray(epsilons, dtype=np.float64), (num_envs,))
+        n = max(s.world.num_agents for s in self.slots)
+        obs = np.zeros((num_envs, n, *OBS_SHAPE), bool)
+        onehot = np.zeros((num_envs, n, NUM_ACTIONS), np.float32)
+        positions = np.zeros((num_envs, n, 2), np.int64)
+        hidden = torch.zeros(num_envs, n, net.hidden_size)
+        agent_mask = np.zeros((num_envs, n), bool)
+        for b, s in enumerate(self.slots):
+            k = s.world.num_agents
+            obs[b, :k], onehot[b, :k] = s.world.observe()
+            positions[b, :k] = s.world.positions
+            hidden[b, :k] = s.hidden
+            agent_mask[b, :k] = True
+        # Padding agents sit far away so that they are nobody's FOV neighbour.
+        positions[~agent_mask] = -1000
+        q, hidden_next, requests = net.forward_batch(
+            torch.from_numpy(obs), torch.from_numpy(onehot), torch.from_numpy(positions), hidden,
+            torch.from_numpy(agent_mask), None, self.config.comm_mode)
+        greedy = q.argmax(-1).numpy()
+        requests_np = requests.numpy()
+        chunks: list[Chunk] = []
+        stats: list[EpisodeStat] = []
+        for b, s in enumerate(self.slots):
+            world, k = s.world, s.world.num_agents
+            labels = None
+            if self.config.label_with_expert:
+                labels = expert_actions(world.grid, world.positions, world.goals, dist=world.goal_distances,
+                                        priorities=s.expert_priority)
+            if labels is not None and self.rng.random() < expert_prob:
+                actions = labels.copy()
+            else:
+                actions = greedy[b, :k].copy()
+                explore = self.rng.random(1 if self.config.explore_agent0_only else k) < eps[b]
+                actions[:explore.size][explore] = self.rng.integers(NUM_ACTIONS, size=int(explore.sum()))
+            last_act = world.last_actions.copy()
+            before = world.positions.copy()
+            result = world.step(actions)
+            self.env_steps += 1
+            s.agent0_return += float(result.rewards[0])
+            s.expert_priority = np.where(world.on_goal(), s.expert_priority % 1.0, s.expert_priority + 1.0)
+            chunks += s.recorder.add(obs[b, :k], last_act, before, s.hidden.numpy(), requests_np[b, :k, :k],
+                                     actions, result.rewards, result.done, labels)
+            s.hidden = hidden_next[b, :k].clone()
+            if result.done or world.t >= world.max_steps:
+                chunks += s.recorder.finish()
+                stats.append(EpisodeStat(s.setting, bool(result.done), world.t, s.agent0_return))
+                self.curriculum.report(s.setting, bool(result.done))
+                self.slots[b] = self._new_slot()
+        return chunks, stats
+
+
+# ---- run bookkeeping -----------------------------------------------------------------------------------
+
+
+def rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    return {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state()}
+
+
+def set_rng_state(rng: np.random.Generator, state: dict[str, Any]) -> None:
+    rng.bit_generator.state = state["numpy"]
+    torch.set_rng_state(state["torch"])
+
+
+def save_atomic(obj: Any, path: Path) -> None:
+    """torch.save through a temporary file so an interrupted write never leaves a broken checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path | str) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise ValueError(f"cannot read checkpoint {path}: {error}") from error
+    if not isinstance(state, dict) or "model" not in state:
+        raise ValueError(f"{path} is not a dcc-train checkpoint (no 'model' entry)")
+    return state
+
+
+def compact_model_state(net: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
+class RunLogger:
+    """TensorBoard scalars plus a one-line progress report every ``interval_s`` seconds."""
+
+    def __init__(self, run_dir: Path, interval_s: float, enabled_tensorboard: bool = True) -> None:
+        self.interval_s = interval_s
+        self.last = time.monotonic()
+        self.last_updates = 0
+        self.writer = None
+        if enabled_tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.writer = SummaryWriter(str(run_dir / "tb"))
+            except ImportError:  # tensorboard missing: keep the text log only
+                self.writer = None
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        if self.writer is not None:
+            for key, value in values.items():
+                self.writer.add_scalar(key, value, step)
+
+    def due(self) -> bool:
+        return time.monotonic() - self.last >= self.interval_s
+
+    def progress(self, updates: int, line: str) -> None:
+        now = time.monotonic()
+        rate = (updates - self.last_updates) / max(now - self.last, 1e-9)
+        self.last, self.last_updates = now, updates
+        print(f"{time.strftime('%H:%M:%S')} updates {updates} ({rate:.2f}/s) {line}", flush=True)
+        if self.writer is not None:
+            self.writer.add_scalar("perf/updates_per_s", rate, updates)
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def frontier(curriculum: Curriculum) -> str:
+    """The hardest unlocked settings, for the progress line."""
+    max_agents = max(a for a, _ in curriculum.settings)
+    max_size = max(s for _, s in curriculum.settings)
+    return f"{len(curriculum.settings)} settings, max agents {max_agents}, max size {max_size}"

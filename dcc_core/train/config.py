@@ -1,0 +1,153 @@
+"""Typed hyper-parameter sets, one dataclass per training algorithm.
+
+``ApexConfig`` holds the paper's recipe (facts file, "Training recipe") as its defaults. ``ImitationConfig``
+and ``FinetuneConfig`` are the two stages of the recipe that fits a 2-core machine: DAgger imitation through
+the whole DCC network, then in-process Q-learning fine-tuning with the paper's loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from dcc_core.instances import CurriculumConfig
+
+
+@dataclass
+class ReplayConfig:
+    """Prioritized sequence replay, stored as fixed-size chunks of consecutive steps of one episode."""
+
+    capacity: int = 262144  # learnable steps (chunks * chunk_len)
+    chunk_len: int = 64
+    burn_in: int = 20
+    n_step: int = 2
+    alpha: float = 0.6
+    beta: float = 0.4
+    max_agents: int = 16
+    hidden_size: int = 256
+    priority_eps: float = 1e-6
+
+
+@dataclass
+class ApexConfig:
+    """Ape-X on Ray, exactly the paper's settings by default."""
+
+    name: str = "apex"
+    seed: int = 0
+    num_actors: int = 16
+    epsilon_base: float = 0.4
+    epsilon_alpha: float = 7.0
+    explore_agent0_only: bool = True  # only agent 0 explores and is learned from; others give context
+    learn_agent0_only: bool = True
+    actor_update_interval: int = 200  # actor env steps between weight refreshes
+    gamma: float = 0.99
+    lr: float = 2e-4
+    lr_milestones: tuple[int, ...] = (40000, 80000)
+    lr_gamma: float = 0.5
+    grad_clip: float = 40.0
+    batch_size: int = 128
+    learn_len: int = 1  # learned steps per sampled sequence after burn-in (paper: one step)
+    learning_starts: int = 50000
+    target_update_interval: int = 1750
+    total_updates: int = 150000
+    comm_mode: str = "dcc"
+    checkpoint_interval_s: float = 300.0
+    log_interval_s: float = 30.0
+    num_threads: int = 2
+    ray_address: str | None = None
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+    def epsilon(self, actor_index: int) -> float:
+        """Ape-X exploration ladder epsilon_k = base^(1 + alpha * k / (K - 1))."""
+        if self.num_actors <= 1:
+            return self.epsilon_base
+        return self.epsilon_base ** (1.0 + self.epsilon_alpha * actor_index / (self.num_actors - 1))
+
+
+@dataclass
+class ImitationConfig:
+    """DAgger through the whole recurrent, communicating network (local recipe, stage 1)."""
+
+    name: str = "imitation"
+    seed: int = 0
+    num_envs: int = 8  # vectorised envs rolled out together in one batched network call
+    comm_mode: str = "dcc"
+    seq_len: int = 32  # learned steps per training sequence (truncated BPTT)
+    burn_in: int = 8
+    batch_size: int = 12  # sequences per update
+    dataset_capacity: int = 65536  # aggregated dataset, in learnable steps
+    lr: float = 5e-4
+    grad_clip: float = 40.0
+    temperature: float = 0.1  # CE is on Q / temperature so Q gaps stay near return scale
+    beta_start: float = 1.0  # probability of executing the expert's action per env step
+    beta_end: float = 0.0
+    beta_decay_updates: int = 600
+    updates_per_collect: int = 3  # updates between rollout rounds
+    collect_steps: int = 32  # env steps per rollout round
+    learning_starts: int = 2048  # learnable steps in the dataset before updates
+    total_updates: int = 100000
+    max_wall_s: float = 0.0  # 0 = no wall-clock limit
+    checkpoint_interval_s: float = 240.0
+    log_interval_s: float = 30.0
+    num_threads: int = 2
+    frontier_prob: float = 0.5  # half the episodes from the newest unlocked settings: reach 16 agents sooner
+    # The expert drives early episodes, so the learner meets the big settings sooner with a short window.
+    curriculum: CurriculumConfig = field(default_factory=lambda: CurriculumConfig(window=20, pass_rate=0.8))
+
+
+@dataclass
+class FinetuneConfig:
+    """In-process Q-learning from imitation weights with the paper's loss (local recipe, stage 2)."""
+
+    name: str = "finetune"
+    seed: int = 0
+    num_envs: int = 8
+    comm_mode: str = "dcc"
+    epsilon_base: float = 0.4
+    epsilon_alpha: float = 7.0
+    learn_agent0_only: bool = False  # all agents' transitions: the context is encoded anyway
+    gamma: float = 0.99
+    lr: float = 5e-5
+    lr_milestones: tuple[int, ...] = (40000, 80000)
+    lr_gamma: float = 0.5
+    grad_clip: float = 40.0
+    batch_size: int = 8
+    learn_len: int = 16
+    learning_starts: int = 2048
+    target_update_interval: int = 500
+    updates_per_collect: int = 2
+    collect_steps: int = 16
+    total_updates: int = 50000
+    max_wall_s: float = 0.0
+    checkpoint_interval_s: float = 240.0
+    log_interval_s: float = 30.0
+    num_threads: int = 2
+    init_from: str | None = None  # checkpoint or state_dict to start from (imitation weights)
+    frontier_prob: float = 0.25
+    replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=16384, burn_in=8))
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """Plain-dict form (nested dataclasses included) for checkpoints and logs."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Inverse of ``to_dict``; unknown keys are a clear error, nested configs are rebuilt."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        default = getattr(cls(), key)
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            kwargs[key] = from_dict(type(default), value)
+        elif isinstance(default, tuple) and isinstance(value, list):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)

@@ -1,0 +1,108 @@
+"""The learner's unroll replays the actor's decisions exactly; imitation learns; checkpoints resume exactly;
+the curriculum advances from the collector's episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dcc_core.instances import CurriculumConfig, random_instance
+from dcc_core.model import DCCNet, make_lively
+from dcc_core.train.common import Collector, CollectorConfig, to_tensors, unroll
+from dcc_core.train.config import ImitationConfig
+from dcc_core.train.imitation import ImitationTrainer
+from dcc_core.train.replay import EpisodeRecorder, PrioritizedSequenceReplay
+from dcc_core.world import MAPFWorld
+
+
+def _tiny_config(**overrides) -> ImitationConfig:
+    config = ImitationConfig(num_envs=4, seq_len=8, burn_in=2, batch_size=4, dataset_capacity=2048,
+                             learning_starts=64, collect_steps=8, num_threads=1, beta_decay_updates=10,
+                             curriculum=CurriculumConfig(start_agents=2, start_size=10, window=4, pass_rate=0.5))
+    for key, value in overrides.items():
+        setattr(config, key, value)
+    return config
+
+
+def test_unroll_with_replayed_masks_reproduces_the_actor():
+    torch.manual_seed(0)
+    net = make_lively(DCCNet(), seed=3).eval()
+    rng = np.random.default_rng(5)
+    grid, starts, goals = random_instance(rng, 8, 6, density=0.1)
+    world = MAPFWorld(grid, starts, goals)
+    recorder = EpisodeRecorder(chunk_len=6, burn_in=3, n_step=0)
+    replay = PrioritizedSequenceReplay(capacity=24, chunk_len=6, burn_in=3, n_step=0, max_agents=6, alpha=0.0)
+    hidden = torch.zeros(6, 256)
+    actor_q, num_requests = [], 0
+    for _ in range(12):
+        obs, onehot = world.observe()
+        pos = world.positions.copy()
+        with torch.no_grad():
+            q, h_next, req = net.forward_batch(torch.from_numpy(obs)[None], torch.from_numpy(onehot)[None],
+                                               torch.from_numpy(pos)[None], hidden[None])
+        actions = q[0].argmax(-1).numpy()
+        last = world.last_actions.copy()
+        result = world.step(actions)
+        for chunk in recorder.add(obs, last, pos, hidden.numpy(), req[0].numpy(), actions, result.rewards,
+                                  result.done):
+            replay.add(chunk)
+        actor_q.append(q[0])
+        num_requests += int(req.sum())
+        hidden = h_next[0]
+    assert num_requests > 0, "the check needs communication to happen"
+    actor_q = torch.stack(actor_q)  # (12, 6, 5)
+    # Slot 6 = second chunk's first learned step (episode step 6), burn-in from episode step 3.
+    batch = replay.gather(np.array([0, 6]), learn_len=6)
+    with torch.no_grad():
+        q = unroll(net, to_tensors(batch))
+    # fp16 stored hidden states are the only difference.
+    scale = actor_q.abs().max()
+    assert torch.allclose(q[0, 3:9], actor_q[0:6], atol=1e-5 * scale)
+    assert torch.allclose(q[1, 3:9], actor_q[6:12], atol=2e-2 * scale)
+    assert (q[1, 3:9].argmax(-1) == actor_q[6:12].argmax(-1)).float().mean() > 0.95
+
+
+def test_curriculum_advances_from_collected_episodes():
+    from dcc_core.instances import Curriculum
+
+    curriculum = Curriculum(CurriculumConfig(start_agents=1, start_size=10, window=3, pass_rate=0.9))
+    collector = Collector(CollectorConfig(num_envs=3, chunk_len=8, burn_in=0, n_step=0, label_with_expert=True),
+                          curriculum, np.random.default_rng(0))
+    net = DCCNet().eval()
+    episodes = []
+    while len(episodes) < 3:
+        _, stats = collector.step(net, expert_prob=1.0)  # the expert solves the 1-agent maps
+        episodes += stats
+    assert all(e.success for e in episodes)
+    assert (2, 10) in curriculum.settings and (1, 15) in curriculum.settings
+
+
+def test_tiny_imitation_run_loss_falls():
+    trainer = ImitationTrainer(_tiny_config())
+    trainer.collect(40)
+    fixed = trainer.dataset.sample(8, trainer.config.seq_len)
+    with torch.no_grad():
+        before = float(trainer.loss(fixed)[0])
+    for _ in range(25):
+        trainer.update()
+    with torch.no_grad():
+        after, accuracy = trainer.loss(fixed)
+    assert float(after) < 0.7 * before
+    assert accuracy > 0.5
+
+
+def test_checkpoint_resume_gives_the_same_next_update(tmp_path):
+    config = _tiny_config()
+    first = ImitationTrainer(config)
+    first.collect(24)
+    for _ in range(3):
+        first.update()
+    first.save(tmp_path / "ckpt.pt", with_dataset=True)
+    first.update()
+    resumed = ImitationTrainer(config)
+    resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
+    assert resumed.counters.updates == 3
+    resumed.update()
+    for (name, a), b in zip(first.net.state_dict().items(), resumed.net.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    assert resumed.curriculum.settings == first.curriculum.settings
