@@ -80,22 +80,22 @@ def resolve_moves(
         raise ValueError(
             f"positions must be (n, 2) and actions (n,), got {positions.shape} and {actions.shape}"
         )
-    if num_agents and (actions.min() < 0 or actions.max() >= NUM_ACTIONS):
+    # Seen as unsigned, negative actions are huge: one reduction checks both bounds.
+    if num_agents and actions.view(np.uint64).max() >= NUM_ACTIONS:
         raise ValueError(f"actions must lie in 0..{NUM_ACTIONS - 1}, got {actions.tolist()}")
     rows, cols = grid.shape
     agent_ids = np.arange(num_agents)
+    cell_index = np.array([cols, 1], dtype=np.int64)  # (x, y) -> x * cols + y
 
     moving = actions != STAY
     target = positions + ACTIONS[actions]
-    inside = (target[:, 0] >= 0) & (target[:, 0] < rows) & (target[:, 1] >= 0) & (target[:, 1] < cols)
-    # Clipping keeps the obstacle lookup in range; off-map targets are rejected by ``inside`` anyway.
-    target_x = np.clip(target[:, 0], 0, rows - 1)
-    target_y = np.clip(target[:, 1], 0, cols - 1)
-    collided = moving & (~inside | (grid[target_x, target_y] != 0))
+    inside = (target.view(np.uint64) < np.array(grid.shape, dtype=np.uint64)).all(axis=1)
+    current_cell = positions @ cell_index
+    # Off-map targets look up the agent's own (free) cell; ``inside`` rejects them anyway.
+    target_cell = np.where(inside, target @ cell_index, current_cell)
+    collided = moving & (~inside | (grid.ravel()[target_cell] != 0))
     moving &= ~collided
 
-    current_cell = positions[:, 0] * cols + positions[:, 1]
-    target_cell = target_x * cols + target_y
     # Swaps: the agent in my target cell moves into my cell. Undone agents stay put, so undoing a swap
     # never creates a new one and a single pass settles rule 3.
     occupant = np.full(rows * cols, -1, dtype=np.int64)
