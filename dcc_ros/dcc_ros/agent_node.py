@@ -25,6 +25,7 @@ import torch
 from dcc_core.policy import load_any_policy
 from dcc_msgs.msg import Action, Observation, Reply, Request
 from geometry_msgs.msg import Point
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from visualization_msgs.msg import Marker, MarkerArray
@@ -372,7 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv)
     torch.set_num_threads(1)  # one agent = one robot's CPU share; also keeps results thread-count free
     host = rclpy.create_node("dcc_agent_host", start_parameter_services=False)
-    host.declare_parameter("agent_ids", "0")
+    # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
+    host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
     host.declare_parameter("policy", "")
     host.declare_parameter("precreate_publishers", True)
     defaults = AgentConfig()
@@ -382,7 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     executor = SingleThreadedExecutor()
     nodes: list[AgentNode] = []
     try:
-        ids = parse_ids(str(g("agent_ids").value))
+        raw_ids = g("agent_ids").value
+        ids = parse_ids(",".join(map(str, raw_ids)) if isinstance(raw_ids, list | tuple) else str(raw_ids))
         policy_path = str(g("policy").value)
         if not policy_path:
             raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")

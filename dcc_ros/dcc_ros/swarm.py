@@ -162,6 +162,7 @@ class Launcher:
         self.children: list[Child] = []
         self.interrupted = False
         self.failure: str | None = None
+        self.episode_started = False
 
     def spawn_all(self, n: int, files: dict[str, Path], env: dict[str, str]) -> None:
         py = sys.executable
@@ -198,6 +199,8 @@ class Launcher:
         last = {"step": -1}
 
         def on_status(msg: EpisodeStatus) -> None:
+            if msg.state != EpisodeStatus.STARTING:
+                self.episode_started = True
             if self.args.quiet or msg.step == last["step"] or msg.state == EpisodeStatus.STARTING:
                 return
             last["step"] = msg.step
@@ -223,8 +226,8 @@ class Launcher:
                         print(f"respawning {child.name} (exit {code}, restart {child.restarts})", flush=True)
                         child.start(env)
                         continue
-                    if code == 2 or not child.agent_ids:
-                        # Exit 2 = refused its parameters at start: the swarm cannot run.
+                    if code == 2 or not child.agent_ids or not self.episode_started:
+                        # Refused its parameters, or died before the episode: the swarm cannot run.
                         self.failure = f"child {child.name} failed (exit {code}): {child.last_line()}"
                         return
         finally:
@@ -264,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("trace.jsonl", "sim_results.jsonl", "comm_steps.jsonl", "summary.json", "monitor_summary.json"):
         (out / stale).unlink(missing_ok=True)
+    for old_log in (out / "logs").glob("*.log"):
+        old_log.unlink()
     try:
         n = instance_size(args)
     except (ValueError, FileNotFoundError) as err:

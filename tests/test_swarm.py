@@ -1,0 +1,143 @@
+"""The decentralized swarm: real rclpy nodes in separate OS processes over Fast DDS.
+
+The bar: for the same policy file and instance, `dcc-swarm`'s trace equals the in-process per-agent rollout
+(`dcc-eval --form per-agent --trace`) line for line, and the monitor's request count equals the trace's.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+import torch
+
+from dcc_core.instances import random_instance
+from dcc_core.model import DCCNet, make_lively
+from dcc_core.policy import export_policy
+from dcc_core.testsets import save
+from dcc_core.trace import read_trace
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = ROOT / ".venv" / "bin"
+pytestmark = pytest.mark.ros
+
+# (map size, agents, seed): 10 fixed instances up to 16 agents.
+INSTANCES = [(10, 2, 0), (10, 3, 1), (10, 4, 2), (12, 4, 3), (12, 6, 4), (14, 6, 5), (14, 8, 6), (16, 8, 7),
+             (16, 12, 8), (20, 16, 9)]
+MAX_STEPS = 24
+
+
+@pytest.fixture(scope="module")
+def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Weights under which agents move and request each other (default-scale weights would not)."""
+    torch.manual_seed(0)
+    net = make_lively(DCCNet(), seed=3)
+    path = tmp_path_factory.mktemp("policy") / "lively.pt"
+    export_policy(net, path, comm_mode="dcc")
+    return path
+
+
+@pytest.fixture(scope="module")
+def instance_files(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    folder = tmp_path_factory.mktemp("instances")
+    files = []
+    for m, n, seed in INSTANCES:
+        case = random_instance(np.random.default_rng(seed), m, n, 0.2)
+        path = folder / f"{m}length_{n}agents_0.2density_seed{seed}.pth"
+        save(path, [case])
+        files.append(path)
+    return files
+
+
+def run_swarm(policy: Path, test_set: Path, out: Path, env: dict[str, str], *extra: str,
+              timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
+                           "--max-steps", str(MAX_STEPS), "--out", str(out), "--quiet", *extra],
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def run_eval_trace(policy: Path, test_set: Path, trace: Path, comm_mode: str | None = None) -> None:
+    cmd = [str(BIN / "dcc-eval"), "--policy", str(policy), "--test-set", str(test_set), "--form", "per-agent",
+           "--max-steps", str(MAX_STEPS), "--workers", "1", "--trace", str(trace)]
+    if comm_mode:
+        cmd += ["--comm-mode", comm_mode]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+
+
+@pytest.mark.parametrize("index", range(len(INSTANCES)))
+def test_swarm_trace_equals_in_process_per_agent_rollout(index: int, lively_policy: Path,
+                                                          instance_files: list[Path], ros_env: dict[str, str],
+                                                          tmp_path: Path) -> None:
+    test_set = instance_files[index]
+    per_process = "4" if INSTANCES[index][1] >= 12 else "1"  # large swarms: several agents per process
+    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", per_process)
+    assert done.returncode == 0, done.stdout + done.stderr
+    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl")
+    swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
+    expected = read_trace(tmp_path / "eval.jsonl")
+    assert len(swarm) == len(expected) > 0
+    for got, want in zip(swarm, expected, strict=True):
+        assert got == want, f"step {want['step']} differs"
+    summary = json.loads((tmp_path / "swarm" / "summary.json").read_text())
+    trace_requests = sum(len(r["requests"]) for r in swarm)
+    assert summary["requests"] == trace_requests == summary["trace_requests"]
+    assert summary["timeouts"] == 0 and summary["lost_agents"] == []
+    if INSTANCES[index][1] >= 4:
+        assert trace_requests > 0, "the lively policy should communicate"
+
+
+def test_rr_n2_sends_more_requests_than_dcc(lively_policy: Path, instance_files: list[Path],
+                                            ros_env: dict[str, str], tmp_path: Path) -> None:
+    test_set = instance_files[7]
+    for mode in ("rr-n2", "none"):
+        done = run_swarm(lively_policy, test_set, tmp_path / mode, ros_env, "--comm-mode", mode)
+        assert done.returncode == 0, done.stdout + done.stderr
+        run_eval_trace(lively_policy, test_set, tmp_path / f"{mode}.jsonl", comm_mode=mode)
+        assert read_trace(tmp_path / mode / "trace.jsonl") == read_trace(tmp_path / f"{mode}.jsonl")
+    rr = json.loads((tmp_path / "rr-n2" / "summary.json").read_text())
+    none = json.loads((tmp_path / "none" / "summary.json").read_text())
+    assert none["requests"] == 0 and none["replies"] == 0
+    assert rr["requests"] > 0 and rr["replies"] == rr["requests"]
+
+
+def test_bad_agent_parameters_stop_the_node_with_a_clear_error(lively_policy: Path, ros_env: dict[str, str]) -> None:
+    done = subprocess.run([str(BIN / "dcc_agent"), "--ros-args", "-p", "agent_ids:=9", "-p", "num_agents:=4",
+                           "-p", f"policy:={lively_policy}"], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "agent id 9 out of range for num_agents=4" in done.stderr
+    done = subprocess.run([str(BIN / "dcc_agent"), "--ros-args", "-p", "policy:=/nonexistent/policy.pt"],
+                          env=ros_env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "/nonexistent/policy.pt" in done.stderr
+
+
+def test_launcher_reports_missing_policy(tmp_path: Path, instance_files: list[Path]) -> None:
+    done = subprocess.run([str(BIN / "dcc-swarm"), "--policy", str(tmp_path / "nope.pt"), "--test-set",
+                           str(instance_files[0]), "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert done.returncode == 2
+    assert done.stderr.strip() == f"dcc-swarm: policy file {tmp_path / 'nope.pt'} does not exist"
+
+
+def test_sigint_to_launcher_leaves_no_process_behind(lively_policy: Path, instance_files: list[Path],
+                                                     ros_env: dict[str, str], tmp_path: Path) -> None:
+    proc = subprocess.Popen([str(BIN / "dcc-swarm"), "--policy", str(lively_policy), "--test-set",
+                             str(instance_files[6]), "--max-steps", "100000", "--out", str(tmp_path / "o")],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    launcher = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (tmp_path / "o" / "trace.jsonl").exists():
+        time.sleep(0.2)
+    children = launcher.children(recursive=True)
+    assert len(children) >= 10, "monitor, 8 agents and the simulator should be running"
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, f"left behind: {[p.pid for p in alive]}"
+    assert read_trace(tmp_path / "o" / "trace.jsonl"), "finished steps must be on disk"
