@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import rclpy
 import torch
-from dcc_core.policy import load_any_policy
 from dcc_msgs.msg import Action, Observation, Reply, Request
 from geometry_msgs.msg import Point
 from rcl_interfaces.msg import ParameterDescriptor
@@ -31,6 +30,7 @@ from rclpy.node import Node
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dcc_core.grid import NUM_ACTIONS
+from dcc_core.policy import load_any_policy
 
 from .common import (
     LATCHED_QOS,
