@@ -1,0 +1,446 @@
+"""``dcc-eval``: run a policy on test sets and report the paper's metrics per setting.
+
+    dcc-eval --policy PATH|expert|follow --test-set FILE [FILE ...] [--cases N]
+             [--comm-mode dcc|rr-n2|none] [--form batched|per-agent] [--json OUT] [--trace OUT.jsonl]
+             [--workers K] [--expert-time-limit S]
+
+Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
+maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
+communication count (request pairs per episode).
+
+Policies implement ``EpisodePolicy`` (``reset`` per case, ``act`` per step returning actions and
+request pairs): a learned TorchScript policy (``dcc_core.policy.load_policy``), or the built-ins
+``expert`` (the centralized plan of ``dcc_core.expert.solve``, executed step by step; no plan within
+the time limit counts as a failure) and ``follow`` (each agent steps along its own shortest path,
+ties broken by action order, no coordination).
+
+Outputs: a markdown table on stdout; with ``--json OUT``, OUT holds one JSON object for one test set
+or a list of objects (one per set, in the order given) for several, and OUT's stem gets a ``.md``
+table and a ``.png`` plot beside it. ``--trace OUT.jsonl`` writes the shared per-step trace
+(``dcc_core.trace``); with several test sets each gets its own file, ``OUT.<set name>.jsonl``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from dcc_core import expert, testsets
+from dcc_core.grid import ACTIONS, OBS_SHAPE, STAY, UNREACHABLE
+from dcc_core.trace import TraceWriter
+from dcc_core.world import MAPFWorld, default_max_steps
+
+BUILTIN_POLICIES = ("expert", "follow")
+COMM_MODES = ("dcc", "rr-n2", "none")
+FORMS = ("batched", "per-agent")
+NO_REQUESTS = np.zeros((0, 2), dtype=np.int64)
+
+
+class NoPlanError(Exception):
+    """Raised by ``EpisodePolicy.reset`` when the policy cannot play the case: it counts as a failure."""
+
+
+class EpisodePolicy(Protocol):
+    def reset(self, world: MAPFWorld) -> None:
+        """Start a case (hidden state to zeros, plan, ...); may raise NoPlanError."""
+
+    def act(self, world: MAPFWorld) -> tuple[np.ndarray, np.ndarray]:
+        """Actions int64 (n,) for the current step and its request pairs int64 (r, 2) [requester, receiver]."""
+
+
+def shortest_path_actions(goal_distances: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """Per agent, the first action (in action order) that lowers its BFS distance to goal; stay on goal."""
+    num_agents = len(positions)
+    rows, cols = goal_distances.shape[1:]
+    neighbours = positions[:, None, :] + ACTIONS[None, :STAY, :]  # (n, 4, 2)
+    inside = (neighbours.view(np.uint64) < np.array([rows, cols], dtype=np.uint64)).all(axis=2)
+    safe = np.where(inside[..., None], neighbours, positions[:, None, :])
+    agent = np.arange(num_agents)[:, None]
+    neighbour_dist = np.where(inside, goal_distances[agent, safe[..., 0], safe[..., 1]], UNREACHABLE)
+    current = goal_distances[np.arange(num_agents), positions[:, 0], positions[:, 1]]
+    better = neighbour_dist < current[:, None]
+    return np.where(better.any(axis=1), better.argmax(axis=1), STAY).astype(np.int64)
+
+
+class FollowPolicy:
+    """Uncoordinated shortest paths: the baseline every coordinated policy must beat."""
+
+    def reset(self, world: MAPFWorld) -> None:
+        pass
+
+    def act(self, world: MAPFWorld) -> tuple[np.ndarray, np.ndarray]:
+        return shortest_path_actions(world.goal_distances, world.positions), NO_REQUESTS
+
+
+class ExpertPolicy:
+    """Executes the centralized plan of ``dcc_core.expert.solve`` (no communication)."""
+
+    def __init__(self, time_limit_s: float) -> None:
+        self.time_limit_s = time_limit_s
+        self._plan: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
+
+    def reset(self, world: MAPFWorld) -> None:
+        plan = expert.solve(world.grid, world.positions, world.goals, world.max_steps, self.time_limit_s)
+        if plan is None:
+            raise NoPlanError(f"no plan within {self.time_limit_s} s")
+        self._plan = plan
+        self._actions = expert.plan_actions(plan)
+
+    def act(self, world: MAPFWorld) -> tuple[np.ndarray, np.ndarray]:
+        assert self._plan is not None and self._actions is not None, "act() before reset()"
+        # The plan promises legality under the world rules; a deviation is a planner bug, not a failure.
+        if not np.array_equal(world.positions, self._plan[world.t]):
+            raise RuntimeError(f"expert plan diverged from the world at step {world.t}")
+        return self._actions[world.t], NO_REQUESTS
+
+
+class LearnedPolicy:
+    """A TorchScript DCC policy, batched (``step_batched``) or per agent (propose/answer/decide)."""
+
+    def __init__(self, path: str, comm_mode: str | None, form: str | None) -> None:
+        import torch  # only learned policies need torch; keeps the built-ins light in every worker
+
+        from dcc_core import policy as policy_module
+
+        try:
+            self.policy = policy_module.load_policy(path)
+        except (RuntimeError, OSError) as error:  # torch.jit.load's errors for a file that is no policy
+            raise ValueError(f"cannot load policy {path}: {str(error).splitlines()[0]}") from None
+        obs_shape = tuple(int(s) for s in self.policy.obs_shape)
+        if obs_shape != OBS_SHAPE:
+            raise ValueError(f"policy {path} expects observations of shape {obs_shape}, the world gives {OBS_SHAPE}")
+        self.comm_mode = comm_mode or str(self.policy.comm_mode)
+        self.form = form or "batched"
+        self._torch = torch
+        self._run_per_agent = policy_module.run_per_agent if self.form == "per-agent" else None
+        self._hidden = None
+
+    def reset(self, world: MAPFWorld) -> None:
+        self._hidden = self._torch.zeros(world.num_agents, int(self.policy.hidden_size))
+
+    def act(self, world: MAPFWorld) -> tuple[np.ndarray, np.ndarray]:
+        torch = self._torch
+        obs, last_action = world.observe()
+        inputs = (torch.from_numpy(obs).float(), torch.from_numpy(last_action),
+                  torch.from_numpy(world.positions), self._hidden, self.comm_mode)
+        with torch.inference_mode():
+            if self._run_per_agent is None:
+                actions, _q, requests, self._hidden = self.policy.step_batched(*inputs)
+            else:
+                actions, _q, requests, self._hidden = self._run_per_agent(self.policy, *inputs)
+        return actions.numpy().astype(np.int64), requests.numpy().astype(np.int64).reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """What a worker process needs to build its own copy of the policy."""
+
+    name: str  # "expert", "follow" or a TorchScript path
+    comm_mode: str | None = None
+    form: str | None = None
+    expert_time_limit_s: float = 10.0
+
+    @property
+    def builtin(self) -> bool:
+        return self.name in BUILTIN_POLICIES
+
+
+def make_policy(spec: PolicySpec) -> EpisodePolicy:
+    if spec.name == "follow":
+        return FollowPolicy()
+    if spec.name == "expert":
+        return ExpertPolicy(spec.expert_time_limit_s)
+    if not Path(spec.name).is_file():
+        raise ValueError(
+            f"unknown policy {spec.name!r}: not a file, nor a built-in policy ({', '.join(BUILTIN_POLICIES)})"
+        )
+    return LearnedPolicy(spec.name, spec.comm_mode, spec.form)
+
+
+# One trace step: (step, positions before it, actions, rewards, request pairs); see dcc_core.trace.
+TraceStep = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+@dataclass(frozen=True)
+class CaseResult:
+    case: int
+    success: bool
+    steps: int  # the step limit for a failed case
+    requests: int
+    compute_s: float  # wall time of the case in its process
+    trace: list[TraceStep] | None = None
+
+
+def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
+             record_trace: bool = False) -> CaseResult:
+    """Play one case until every agent is on its goal or the step limit."""
+    started = time.perf_counter()
+    world = MAPFWorld(grid, starts, goals)
+    trace: list[TraceStep] | None = [] if record_trace else None
+    try:
+        policy.reset(world)
+    except NoPlanError:
+        return CaseResult(case, False, world.max_steps, 0, time.perf_counter() - started, trace)
+    total_requests = 0
+    while not world.done and world.t < world.max_steps:
+        positions = world.positions  # step() replaces the array, so this stays the "before" positions
+        actions, requests = policy.act(world)
+        result = world.step(actions)
+        total_requests += len(requests)
+        if trace is not None:
+            trace.append((world.t - 1, positions, actions, result.rewards, requests))
+    steps = world.t if world.done else world.max_steps
+    return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace)
+
+
+# Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
+_worker_policy: EpisodePolicy | None = None
+
+
+def _init_worker(spec: PolicySpec) -> None:
+    global _worker_policy
+    if not spec.builtin:
+        import torch
+
+        torch.set_num_threads(1)  # one process per core already
+    _worker_policy = make_policy(spec)
+
+
+def _run_task(task: tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool]) -> tuple[int, CaseResult]:
+    set_index, case, grid, starts, goals, record_trace = task
+    assert _worker_policy is not None
+    return set_index, run_case(_worker_policy, case, grid, starts, goals, record_trace)
+
+
+@dataclass(frozen=True)
+class TestSet:
+    path: Path
+    cases: list[testsets.Case]
+
+    @property
+    def label(self) -> str:
+        return self.path.name.removesuffix(".gz").removesuffix(".pth")
+
+    @property
+    def map_size(self) -> int:
+        return int(self.cases[0][0].shape[0])
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.cases[0][1].shape[0])
+
+
+def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec,
+              comm_mode: str, form: str | None) -> dict:
+    """The JSON record of one test set; key names up to ``avg_requests`` are a contract."""
+    parsed = testsets.parse_testset_filename(test_set.path)
+    density = parsed[2] if parsed else float(np.mean([c[0].mean() for c in test_set.cases]))
+    return {
+        "test_set": str(test_set.path),
+        "policy": spec.name,
+        "comm_mode": comm_mode,
+        "cases": len(results),
+        "success_rate": float(np.mean([r.success for r in results])),
+        "avg_steps": float(np.mean([r.steps for r in results])),
+        "avg_requests": float(np.mean([r.requests for r in results])),
+        "form": form,
+        "map_size": test_set.map_size,
+        "num_agents": test_set.num_agents,
+        "density": density,
+        "max_steps": default_max_steps(test_set.map_size),
+        "successes": int(sum(r.success for r in results)),
+        "avg_case_s": float(np.mean([r.compute_s for r in results])),
+        "per_case": [{"case": r.case, "success": r.success, "steps": r.steps, "requests": r.requests}
+                     for r in results],
+    }
+
+
+def markdown_table(records: Sequence[dict]) -> str:
+    lines = ["| test set | map | agents | cases | success rate | avg steps | avg requests |",
+             "|---|---|---|---|---|---|---|"]
+    for r in records:
+        lines.append(f"| {Path(r['test_set']).name} | {r['map_size']}x{r['map_size']} | {r['num_agents']} "
+                     f"| {r['cases']} | {r['success_rate']:.3f} | {r['avg_steps']:.2f} | {r['avg_requests']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(records: Sequence[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    fig, (ax_success, ax_steps) = plt.subplots(1, 2, figsize=(10, 4))
+    for map_size in sorted({r["map_size"] for r in records}):
+        rows = sorted((r for r in records if r["map_size"] == map_size), key=lambda r: r["num_agents"])
+        agents = [r["num_agents"] for r in rows]
+        label = f"{map_size}x{map_size}"
+        ax_success.plot(agents, [r["success_rate"] for r in rows], marker="o", label=label)
+        ax_steps.plot(agents, [r["avg_steps"] for r in rows], marker="o", label=label)
+    for ax, ylabel in ((ax_success, "success rate"), (ax_steps, "average steps")):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("agents")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    ax_success.set_ylim(-0.02, 1.02)
+    fig.suptitle(f"policy {Path(records[0]['policy']).name}, comm mode {records[0]['comm_mode']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def trace_paths(trace: Path, sets: Sequence[TestSet]) -> list[Path]:
+    if len(sets) == 1:
+        return [trace]
+    return [trace.with_name(f"{trace.stem}.{s.label}{trace.suffix or '.jsonl'}") for s in sets]
+
+
+def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Path | None = None,
+             progress: bool = True) -> list[dict]:
+    """Run every case of every set; return one summary record per set."""
+    from tqdm import tqdm
+
+    probe = make_policy(spec)  # fails fast (unknown name, bad file) before any worker starts
+    comm_mode = "none" if spec.builtin else probe.comm_mode
+    form = None if spec.builtin else probe.form
+    tasks = [(k, i, *case, trace is not None) for k, s in enumerate(sets) for i, case in enumerate(s.cases)]
+    writers = None
+    if trace is not None:
+        writers = []
+        for path in trace_paths(trace, sets):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("")  # TraceWriter appends: start from an empty file
+            writers.append(TraceWriter(path))
+    results: list[list[CaseResult]] = [[] for _ in sets]
+    workers = max(1, min(workers, len(tasks)))
+    bar = tqdm(total=len(tasks), desc=f"dcc-eval {Path(spec.name).name}", unit="case", disable=not progress)
+    pool = None
+    try:
+        if workers == 1:
+            _init_worker(spec)
+            outcomes = map(_run_task, tasks)
+        else:
+            # spawn: workers start clean (no forked torch threads or locks from this process).
+            pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (spec,))
+            outcomes = pool.imap(_run_task, tasks)  # in order, so traces come out case by case
+        for set_index, result in outcomes:
+            results[set_index].append(result)
+            if writers is not None:
+                for step, positions, actions, rewards, requests in result.trace:
+                    writers[set_index].write(result.case, step, positions, actions, rewards, requests.tolist())
+            bar.update()
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+        for writer in writers or []:
+            writer.close()
+    return [summarize(s, results[k], spec, comm_mode, form) for k, s in enumerate(sets)]
+
+
+class _OneLineErrorParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's default prints the whole usage first
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _OneLineErrorParser(prog="dcc-eval", description="Evaluate a MAPF policy on test sets.")
+    parser.add_argument("--policy", required=True, help="TorchScript policy file, or 'expert' or 'follow'")
+    parser.add_argument("--test-set", type=Path, nargs="+", required=True, help="test-set files (.pth, .pth.gz)")
+    parser.add_argument("--cases", type=_positive_int, help="evaluate only the first N cases of each set")
+    parser.add_argument("--comm-mode", choices=COMM_MODES, help="learned policies: default the policy's own")
+    parser.add_argument("--form", choices=FORMS, help="learned policies: batched (default) or per-agent")
+    parser.add_argument("--json", type=Path, help="write the results (and a .md table, a .png plot beside)")
+    parser.add_argument("--trace", type=Path, help="write the per-step trace (JSON lines)")
+    parser.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1, help="processes")
+    parser.add_argument("--expert-time-limit", type=_positive_float, default=10.0,
+                        help="seconds the expert may plan each case (default 10)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def load_sets(paths: Sequence[Path], cases: int | None) -> list[TestSet]:
+    sets = []
+    for path in paths:
+        loaded = testsets.load(path)
+        if cases is not None:
+            if cases > len(loaded):
+                raise ValueError(f"--cases {cases} exceeds the {len(loaded)} cases of {path}")
+            loaded = loaded[:cases]
+        sets.append(TestSet(path, loaded))
+    return sets
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit)
+    if spec.builtin and (args.comm_mode or args.form):
+        parser.error(f"--comm-mode and --form apply to learned policies, not to the built-in {spec.name!r}")
+    try:
+        sets = load_sets(args.test_set, args.cases)
+        records = evaluate(spec, sets, args.workers, args.trace, progress=not args.no_progress)
+    except (ValueError, OSError) as error:
+        message = f"{error.filename}: {error.strerror}" if isinstance(error, OSError) and error.strerror else error
+        print(f"dcc-eval: error: {message}", file=sys.stderr)
+        return 1
+    table = markdown_table(records)
+    print(table, end="")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        payload = records[0] if len(records) == 1 else records
+        args.json.write_text(json.dumps(payload, indent=1) + "\n")
+        args.json.with_suffix(".md").write_text(table)
+        plot(records, args.json.with_suffix(".png"))
+    return 0
+
+
+__all__ = [
+    "CaseResult",
+    "EpisodePolicy",
+    "ExpertPolicy",
+    "FollowPolicy",
+    "LearnedPolicy",
+    "NoPlanError",
+    "PolicySpec",
+    "evaluate",
+    "main",
+    "make_policy",
+    "run_case",
+    "shortest_path_actions",
+]
+
+if __name__ == "__main__":
+    raise SystemExit(main())
