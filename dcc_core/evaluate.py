@@ -328,9 +328,8 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
     bar = tqdm(total=len(tasks), desc=f"dcc-eval {Path(spec.name).name}", unit="case", disable=not progress)
     pool = None
     try:
-        if workers == 1:
-            _init_worker(spec)
-            outcomes = map(_run_task, tasks)
+        if workers == 1:  # in this process, with the policy already built
+            outcomes = ((task[0], run_case(probe, *task[1:])) for task in tasks)
         else:
             # spawn: workers start clean (no forked torch threads or locks from this process).
             pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (spec,))
