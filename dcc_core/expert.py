@@ -6,11 +6,14 @@ never onto an obstacle, never two agents in one cell, never two agents swapping 
 agent into the cell it vacates and rotations of three or more agents are legal.
 
 - ``solve`` runs LaCAM: a depth-first search over configurations whose successors come from PIBT under
-  lazily added constraints, so it is complete (it finds a plan whenever one exists, given time). Its first
-  plan follows PIBT wherever PIBT makes progress, which keeps makespans short; where PIBT would livelock
-  the search leaves the PIBT trajectory.
-- ``pibt_solve`` runs plain PIBT (the baseline of ``scripts/bench_expert.py``).
-- ``expert_actions`` is one PIBT step from any configuration: the DAgger labeler.
+  lazily added constraints, so it is complete (it finds a plan whenever one exists, given time, and
+  proves small hopeless cases hopeless). Its first plan follows PIBT wherever PIBT makes progress, which
+  keeps makespans near the lower bound; where PIBT would livelock the search leaves the PIBT trajectory.
+  PIBT here has the swap technique of Okumura's LaCAM2/3 code, and each connected free component's
+  agents are searched on their own.
+- ``pibt_solve`` runs PIBT alone (plain by default: the baseline of ``scripts/bench_expert.py``).
+- ``expert_actions`` is one PIBT step from any configuration (the stateless DAgger labeler);
+  ``PIBTLabeler`` is the same step with PIBT's history, for labeling along a whole rollout.
 
 Internally a cell is a flat index ``x * width + y``; a configuration is a list of flat cells, one per agent.
 """
@@ -45,8 +48,6 @@ class SolverConfig:
 
     # Seeds the PIBT tie-breaking and LaCAM's successor order; equal seeds give equal plans.
     seed: int = 0
-    # Chance of resuming the search from the start on meeting a known configuration (LaCAM3 uses 0.1).
-    restart_prob: float = 0.0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -113,7 +114,7 @@ class _PIBT:
         self.occupied_now = [-1] * inst.num_cells
         self.occupied_next = [-1] * inst.num_cells
 
-    # The swap technique of LaCAM3 (Okumura, AAMAS 2024): plain PIBT cannot make two agents in a
+    # The swap technique of Okumura's LaCAM2/LaCAM3 code: plain PIBT cannot make two agents in a
     # corridor pass each other. When the agent ahead must get behind us, we step back instead and pull
     # it along, until the pair reaches a cell where it can pass.
 
@@ -278,8 +279,8 @@ class _HighNode:
     tree: deque[_LowNode] = field(default_factory=lambda: deque([_LowNode()]))
 
 
-def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: float, max_steps: int,
-           restart_prob: float) -> list[list[int]] | None:
+def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: float,
+           max_steps: int) -> list[list[int]] | None:
     """LaCAM's depth-first search; the plan (list of configurations) or None (none within
     ``max_steps`` found before ``deadline``, or the search space is exhausted)."""
     goals = inst.goals
@@ -316,9 +317,7 @@ def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: flo
         key = tuple(nxt)
         seen = explored.get(key)
         if seen is not None:
-            # Known configuration: resume there (LaCAM); sometimes from the start instead (LaCAM3's
-            # random restarts), which gets the search out of a region PIBT keeps leading back to.
-            open_stack.append(root if rng.random() < restart_prob else seen)
+            open_stack.append(seen)  # known configuration: resume the search there (LaCAM)
             continue
         prio = _next_priorities(high.priorities, nxt, goals)
         node = _HighNode(nxt, high, high.depth + 1, prio, _order(prio))
@@ -369,7 +368,7 @@ def solve(
         members = np.flatnonzero(group_of == label)
         inst = _Instance(grid, goals[members], dist[members])
         rng = random.Random(config.seed)
-        part = _lacam(inst, inst.flat(starts[members]), rng, deadline, max_steps, config.restart_prob)
+        part = _lacam(inst, inst.flat(starts[members]), rng, deadline, max_steps)
         if part is None:
             return None
         cells = inst.cells(part)
@@ -413,17 +412,13 @@ def _labeling_instance(grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | N
     """The flat tables of (grid, goals), cached: a labeler is called at every step of a rollout on the
     same map and goals, and building the tables costs ~20x one PIBT step. ``dist`` must be
     ``distance_maps(grid, goals)`` (it only saves the BFS on a cache miss)."""
+    if dist is not None and np.shape(dist) != (len(goals), *grid.shape):
+        want = (len(goals), *grid.shape)
+        raise ValueError(f"dist must have shape {want} (distance_maps(grid, goals)), got {np.shape(dist)}")
     key = (grid.shape, grid.tobytes(), goals.tobytes())
     inst = _LABELING_CACHE.pop(key, None)
     if inst is None:
-        if dist is None:
-            dist = distance_maps(grid, goals)
-        else:
-            dist = np.asarray(dist)
-            want = (len(goals), *grid.shape)
-            if dist.shape != want:
-                raise ValueError(f"dist must have shape {want} (distance_maps(grid, goals)), got {dist.shape}")
-        inst = _Instance(grid, goals, dist)
+        inst = _Instance(grid, goals, distance_maps(grid, goals) if dist is None else np.asarray(dist))
         if len(_LABELING_CACHE) >= _LABELING_CACHE_SIZE:
             _LABELING_CACHE.pop(next(iter(_LABELING_CACHE)))  # least recently used
     _LABELING_CACHE[key] = inst

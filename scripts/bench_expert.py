@@ -2,7 +2,7 @@
 """Benchmark the centralized expert (``dcc_core.expert.solve``, LaCAM) against plain PIBT.
 
 For every agent count it solves the cases of ``{m}length_{n}agents_{d}density.pth`` in ``--testsets``
-(or, where that file does not exist, ``--cases`` instances drawn by ``dcc_core.instances`` from a fixed
+(``.pth`` or ``.pth.gz``; where neither exists, ``--cases`` instances drawn by ``dcc_core.instances`` from a fixed
 seed, said so in the table), replays every plan through ``dcc_core.world.resolve_moves`` and prints a
 markdown table: success rate, average steps (a failure counts the episode limit, as in the paper),
 median / p95 solve time, and the paper's centralized ODrM* steps for reference.
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dcc_core import expert
+from dcc_core import expert, testsets
 from dcc_core.grid import distance_maps
 from dcc_core.instances import random_instance
 from dcc_core.world import default_max_steps, resolve_moves
@@ -47,11 +47,10 @@ class BenchConfig:
 
 def load_cases(cfg: BenchConfig, num_agents: int) -> tuple[list[Case], str]:
     """The setting's test set file if it exists, else generated cases; and where they came from."""
-    path = cfg.testsets / f"{cfg.map_size}length_{num_agents}agents_{cfg.density}density.pth"
-    if path.exists():
-        from dcc_core import testsets  # imported late: only needed when the files exist
-
-        return list(testsets.load(path))[: cfg.cases], path.name
+    for compressed in (False, True):
+        path = cfg.testsets / testsets.testset_filename(cfg.map_size, num_agents, cfg.density, compressed)
+        if path.exists():
+            return list(testsets.load(path))[: cfg.cases], path.name
     rng = np.random.default_rng([cfg.seed, cfg.map_size, num_agents])
     cases = [random_instance(rng, cfg.map_size, num_agents, cfg.density) for _ in range(cfg.cases)]
     return cases, f"generated, seed {cfg.seed}"
