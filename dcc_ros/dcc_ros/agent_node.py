@@ -23,7 +23,7 @@ import numpy as np
 import rclpy
 import torch
 from dcc_msgs.msg import Action, Observation, Reply, Request
-from geometry_msgs.msg import Point
+from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -33,14 +33,17 @@ from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import load_any_policy
 
 from .common import (
+    COMMANDED_TOPIC,
     LATCHED_QOS,
     MESSAGE_SIZE,
     WRITER_QOS,
     AgentObservation,
     DropCounter,
     action_topic,
+    cell_center,
     decode_observation,
     float_array,
+    goal_pose_topic,
     inbox_qos,
     markers_topic,
     observation_topic,
@@ -85,6 +88,7 @@ class AgentConfig:
     best_effort: bool = False
     publish_markers: bool = False
     resolution: float = 1.0
+    publish_goal_pose: bool = False  # real robots: relay the commanded cell as this robot's goal pose
 
 
 class AgentNode(Node):
@@ -117,6 +121,9 @@ class AgentNode(Node):
         self.marker_pub = (self.create_publisher(MarkerArray, markers_topic(agent_id), LATCHED_QOS)
                            if self.publish_markers else None)
         self.create_subscription(Observation, observation_topic(agent_id), self.on_observation, LATCHED_QOS)
+        if config.publish_goal_pose:
+            self.goal_pub = self.create_publisher(PoseStamped, goal_pose_topic(agent_id), LATCHED_QOS)
+            self.create_subscription(PoseArray, COMMANDED_TOPIC, self.on_commanded, LATCHED_QOS)
         self.create_subscription(Request, request_topic(agent_id), self.on_request, inbox_qos(self.best_effort))
         self.create_subscription(Reply, reply_topic(agent_id), self.on_reply, inbox_qos(self.best_effort))
         # One timer bounds every wait; it is re-armed when a wait starts and cancelled when it ends.
@@ -319,6 +326,15 @@ class AgentNode(Node):
         if self.marker_pub is not None:
             self.marker_pub.publish(self._markers(work))
 
+    def on_commanded(self, msg: PoseArray) -> None:
+        """The conflict-resolved next cells of all robots: drive ours to the centre of its own."""
+        if self.agent_id >= len(msg.poses):
+            self.drops.drop("commanded-too-short", f"{len(msg.poses)} poses")
+            return
+        goal = PoseStamped(header=msg.header)
+        goal.pose = msg.poses[self.agent_id]
+        self.goal_pub.publish(goal)
+
     def _arm_wait(self, seconds: float) -> None:
         self.wait_timer.cancel()
         self.wait_timer.timer_period_ns = int(max(seconds, 1e-3) * 1e9)
@@ -334,8 +350,9 @@ class AgentNode(Node):
         res = self.resolution
         x, y = work.obs.cell
 
-        def point(cx: float, cy: float) -> Point:
-            return Point(x=(cy + 0.5) * res, y=(cx + 0.5) * res, z=0.0)
+        def point(cx: int, cy: int) -> Point:
+            px, py = cell_center((cx, cy), res)
+            return Point(x=px, y=py, z=0.0)
 
         me = Marker(ns="agents", id=self.agent_id, type=Marker.SPHERE, action=Marker.ADD)
         me.header.frame_id = "map"

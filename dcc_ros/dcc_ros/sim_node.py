@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from dcc_msgs.msg import Action, EpisodeStatus, Observation
-from geometry_msgs.msg import Pose, PoseArray
+from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -29,6 +29,8 @@ from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, fov_neighbors
 
 from .common import (
+    COMMANDED_TOPIC,
+    EVENT_QOS,
     GOALS_TOPIC,
     LATCHED_QOS,
     MAP_TOPIC,
@@ -37,9 +39,12 @@ from .common import (
     WRITER_QOS,
     DropCounter,
     action_topic,
+    cell_center,
     encode_observation,
     observation_topic,
+    point_to_cell,
     request_topic,
+    robot_pose_topic,
 )
 from .instance_source import load_instance
 
@@ -81,6 +86,10 @@ class SimNode(Node):
         self.declare_parameter("trace_path", "")
         self.declare_parameter("result_path", "")
         self.declare_parameter("instance_path", "")  # .npz of (grid, starts, goals), for renderers
+        # "grid": positions are the simulator's own; "robots": every agent's cell comes from its robot's
+        # geometry_msgs/PoseStamped on /agent_<i>/pose, mapped through the map's origin and resolution.
+        self.declare_parameter("pose_source", "grid")
+        self.declare_parameter("robot_deadline_s", 30.0)
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.case = int(p("case"))
@@ -101,12 +110,23 @@ class SimNode(Node):
         self.trace = TraceWriter(str(p("trace_path")) or None)
         self.result_path = Path(str(p("result_path"))) if p("result_path") else None
         self.drops = DropCounter(self.get_logger())
+        self.pose_source = str(p("pose_source"))
+        if self.pose_source not in ("grid", "robots"):
+            raise ValueError(f"pose_source must be 'grid' or 'robots', got {self.pose_source!r}")
+        self.robot_deadline = float(p("robot_deadline_s"))
+        self.robot_cells: dict[int, tuple[int, int]] = {}
+        self.driving_since: float | None = None
 
         self.map_pub = self.create_publisher(OccupancyGrid, MAP_TOPIC, LATCHED_QOS)
         self.status_pub = self.create_publisher(EpisodeStatus, STATUS_TOPIC, LATCHED_QOS)
         self.poses_pub = self.create_publisher(PoseArray, POSES_TOPIC, LATCHED_QOS)
         self.goals_pub = self.create_publisher(PoseArray, GOALS_TOPIC, LATCHED_QOS)
         self.obs_pubs = [self.create_publisher(Observation, observation_topic(i), LATCHED_QOS) for i in range(self.n)]
+        self.commanded_pub = self.create_publisher(PoseArray, COMMANDED_TOPIC, LATCHED_QOS)
+        if self.pose_source == "robots":
+            for i in range(self.n):
+                self.create_subscription(PoseStamped, robot_pose_topic(i), lambda m, i=i: self.on_robot_pose(i, m),
+                                         EVENT_QOS)
         self.action_subs = [self.create_subscription(Action, action_topic(i), lambda m, i=i: self.on_action(i, m),
                                                      WRITER_QOS) for i in range(self.n)]
 
@@ -120,9 +140,12 @@ class SimNode(Node):
         self.created = time.monotonic()
         self.map_pub.publish(self._occupancy_grid())
         self.goals_pub.publish(self._pose_array(self.world.goals))
+        self.poses_pub.publish(self._pose_array(self.world.positions))  # where (simulated) robots start
         self.deadline_timer = self.create_timer(self.step_deadline, self.on_deadline)
         self.deadline_timer.cancel()
         self.start_timer = self.create_timer(0.1, self.try_start)
+        self.arrival_timer = self.create_timer(0.1, self.check_arrivals)
+        self.arrival_timer.cancel()
         self._status(EpisodeStatus.STARTING)
         self.get_logger().info(f"{self.n} agents on {grid.shape[0]}x{grid.shape[1]}, case {self.case}; "
                                "waiting for the agents")
@@ -132,6 +155,8 @@ class SimNode(Node):
         for i in range(self.n):
             if self.obs_pubs[i].get_subscription_count() < 1 or self.action_subs[i].get_publisher_count() < 1:
                 return False
+        if self.pose_source == "robots" and len(self.robot_cells) < self.n:
+            return False
         if self.wait_for_peers and self.n > 1:
             # Every agent pre-creates its inbox publishers to all others: wait until discovery shows them.
             return all(self.count_publishers(request_topic(i)) >= self.n - 1 for i in range(self.n))
@@ -150,6 +175,11 @@ class SimNode(Node):
     def start_episode(self, start_wait_s: float = 0.0) -> None:
         grid, starts, goals = self.instance
         self.world = MAPFWorld(grid, starts, goals, max_steps=self.world.max_steps)
+        if self.pose_source == "robots":
+            measured = np.array([self.robot_cells[i] for i in range(self.n)], dtype=np.int64)
+            if not np.array_equal(measured, starts):
+                self.get_logger().warning("robots are not on the instance's start cells; starting from where they are")
+                self.world.set_positions(measured)
         # A fresh random id: a restarted simulator never reuses the id of an episode agents remember.
         self.episode_id = secrets.randbelow(2**31 - 1) + 1
         self.record = EpisodeRecord(episode_id=self.episode_id, case=self.case, num_agents=self.n,
@@ -159,6 +189,7 @@ class SimNode(Node):
 
     # --- the step loop --------------------------------------------------------------------------------
     def publish_step(self) -> None:
+        self.arrival_timer.cancel()
         w = self.world
         obs, _ = w.observe()
         neighbours = fov_neighbors(w.positions)
@@ -236,8 +267,47 @@ class SimNode(Node):
         if done:
             rec.success = bool(result.done)
             self.end_episode()
+        elif self.pose_source == "robots":
+            # The conflict-resolved cells are the robots' commands; the next step waits for them to arrive.
+            self.commanded_pub.publish(self._pose_array(w.positions))
+            self.driving_since = time.monotonic()
+            self.check_arrivals()
         else:
             self.publish_step()
+
+    # --- real-robot pose source ------------------------------------------------------------------------
+    def on_robot_pose(self, agent: int, msg: PoseStamped) -> None:
+        cell = point_to_cell(msg.pose.position.x, msg.pose.position.y, self.resolution)
+        rows, cols = self.world.grid.shape
+        if not (0 <= cell[0] < rows and 0 <= cell[1] < cols):
+            self.drops.drop("pose-off-map", f"agent {agent} at ({msg.pose.position.x:.2f}, {msg.pose.position.y:.2f})")
+            return
+        self.robot_cells[agent] = cell
+        if self.driving_since is not None:
+            self.check_arrivals()
+
+    def check_arrivals(self) -> None:
+        """Advance once every robot stands in its commanded cell, or when the robot deadline passes."""
+        if self.driving_since is None:
+            self.arrival_timer.cancel()
+            return
+        w = self.world
+        commanded = [tuple(map(int, c)) for c in w.positions]
+        late = [i for i in range(self.n) if self.robot_cells.get(i) != commanded[i]]
+        if late and time.monotonic() - self.driving_since < self.robot_deadline:
+            if self.arrival_timer.is_canceled():
+                self.arrival_timer.reset()  # re-check at the deadline even if no pose arrives
+            return
+        if late:
+            measured = np.array([self.robot_cells.get(i, commanded[i]) for i in range(self.n)], dtype=np.int64)
+            try:
+                w.set_positions(measured)  # the world follows the robots, not the plan
+            except ValueError as err:
+                self.get_logger().warning(f"robots {late} off their cells and the measured cells are invalid "
+                                          f"({err}); keeping the commanded cells")
+            self.get_logger().warning(f"step {w.t}: robots {late} did not reach their cells in time")
+        self.driving_since = None
+        self.publish_step()
 
     def end_episode(self) -> None:
         rec = self.record
@@ -291,10 +361,9 @@ class SimNode(Node):
         msg = PoseArray()
         msg.header.frame_id = "map"
         msg.header.stamp = self.get_clock().now().to_msg()
-        res = self.resolution
-        for x, y in cells:
+        for cell in cells:
             pose = Pose()
-            pose.position.x, pose.position.y = (float(y) + 0.5) * res, (float(x) + 0.5) * res
+            pose.position.x, pose.position.y = cell_center(cell, self.resolution)
             pose.orientation.w = 1.0
             msg.poses.append(pose)
         return msg

@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--bag", action="store_true", help="record the protocol topics to OUT/bag (rosbag2)")
     ap.add_argument("--markers", action="store_true", help="agents publish visualization_msgs/MarkerArray")
     ap.add_argument("--respawn", action="store_true", help="restart agent processes that die")
+    ap.add_argument("--pose-source", choices=["grid", "robots"], default="grid",
+                    help="robots: cells come from /agent_i/pose (geometry_msgs/PoseStamped) of real robots")
+    ap.add_argument("--fake-robots", action="store_true",
+                    help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
     ap.add_argument("--quiet", action="store_true", help="no per-step line")
     ap.add_argument("--out", required=True, help="output directory")
     return ap
@@ -107,15 +111,16 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
            "max_steps": args.max_steps, "episodes": args.episodes, "step_deadline_s": args.step_deadline,
            "start_timeout_s": args.start_timeout, "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
-           "wait_for_peers": n <= 32}
+           "wait_for_peers": n <= 32, "pose_source": args.pose_source}
     monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
                "best_effort": args.best_effort}
     agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
               "best_effort": args.best_effort, "publish_markers": args.markers,
-              "precreate_publishers": n <= 32}
+              "precreate_publishers": n <= 32, "publish_goal_pose": args.pose_source == "robots"}
+    robots = {"num_agents": n, "seed": args.seed}
     files = {}
-    for name, params in (("dcc_sim", sim), ("dcc_monitor", monitor), ("/**", agents)):
+    for name, params in (("dcc_sim", sim), ("dcc_monitor", monitor), ("/**", agents), ("dcc_fake_robots", robots)):
         key = "agents" if name == "/**" else name
         files[key] = out / f"params_{key}.yaml"
         files[key].write_text(yaml.safe_dump({name: {"ros__parameters": params}}, sort_keys=False))
@@ -170,6 +175,10 @@ class Launcher:
         logs.mkdir(parents=True, exist_ok=True)
         self.children.append(Child("dcc_monitor", [py, "-m", "dcc_ros.monitor_node", "--ros-args", "--params-file",
                                                    str(files["dcc_monitor"])], logs / "monitor.log"))
+        if self.args.fake_robots:
+            self.children.append(Child("dcc_fake_robots", [py, "-m", "dcc_ros.fake_robots", "--ros-args",
+                                                           "--params-file", str(files["dcc_fake_robots"])],
+                                       logs / "fake_robots.log"))
         k = max(1, self.args.agents_per_process)
         for first in range(0, n, k):
             ids = list(range(first, min(n, first + k)))

@@ -1,0 +1,85 @@
+"""`dcc_fake_robots`: simulated robots for the real-robot pose path.
+
+Each robot starts where `/dcc/poses` first puts it, drives toward its latest `/agent_<i>/goal_pose` at a
+bounded speed, and reports a noisy `geometry_msgs/PoseStamped` on `/agent_<i>/pose` at `rate_hz`. Robots
+listed in `stuck_ids` never move (to exercise the simulator's robot deadline).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseArray, PoseStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from .common import EVENT_QOS, LATCHED_QOS, POSES_TOPIC, goal_pose_topic, robot_pose_topic
+
+
+class FakeRobots(Node):
+    def __init__(self) -> None:
+        super().__init__("dcc_fake_robots")
+        self.declare_parameter("num_agents", 4)
+        self.declare_parameter("speed", 4.0)  # metres per second
+        self.declare_parameter("noise_std", 0.05)  # metres, on every reported pose
+        self.declare_parameter("rate_hz", 30.0)
+        self.declare_parameter("seed", 0)
+        self.declare_parameter("stuck_ids", [-1])
+        g = lambda name: self.get_parameter(name).value  # noqa: E731
+        self.n = int(g("num_agents"))
+        self.speed = float(g("speed"))
+        self.noise = float(g("noise_std"))
+        self.dt = 1.0 / float(g("rate_hz"))
+        self.stuck = {int(i) for i in g("stuck_ids") if int(i) >= 0}
+        self.rng = np.random.default_rng(int(g("seed")))
+        self.pos: np.ndarray | None = None  # (n, 2) true metric positions
+        self.goal: np.ndarray | None = None
+        self.pose_pubs = [self.create_publisher(PoseStamped, robot_pose_topic(i), EVENT_QOS) for i in range(self.n)]
+        for i in range(self.n):
+            self.create_subscription(PoseStamped, goal_pose_topic(i), lambda m, i=i: self.on_goal(i, m), LATCHED_QOS)
+        self.create_subscription(PoseArray, POSES_TOPIC, self.on_initial_poses, LATCHED_QOS)
+        self.create_timer(self.dt, self.tick)
+
+    def on_initial_poses(self, msg: PoseArray) -> None:
+        if self.pos is None and len(msg.poses) == self.n:
+            self.pos = np.array([[p.position.x, p.position.y] for p in msg.poses])
+            self.goal = self.pos.copy()
+
+    def on_goal(self, agent: int, msg: PoseStamped) -> None:
+        if self.goal is not None and agent not in self.stuck:
+            self.goal[agent] = (msg.pose.position.x, msg.pose.position.y)
+
+    def tick(self) -> None:
+        if self.pos is None:
+            return
+        delta = self.goal - self.pos
+        dist = np.linalg.norm(delta, axis=1, keepdims=True)
+        step = np.minimum(dist, self.speed * self.dt)
+        self.pos += np.where(dist > 1e-9, delta / np.maximum(dist, 1e-9) * step, 0.0)
+        noisy = self.pos + self.rng.normal(0.0, self.noise, self.pos.shape)
+        now = self.get_clock().now().to_msg()
+        for i, pub in enumerate(self.pose_pubs):
+            msg = PoseStamped()
+            msg.header.stamp, msg.header.frame_id = now, "map"
+            msg.pose.position.x, msg.pose.position.y = float(noisy[i, 0]), float(noisy[i, 1])
+            msg.pose.orientation.w = 1.0
+            pub.publish(msg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    rclpy.init(args=argv)
+    node = FakeRobots()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
