@@ -141,3 +141,37 @@ def test_sigint_to_launcher_leaves_no_process_behind(lively_policy: Path, instan
     gone, alive = psutil.wait_procs(children, timeout=10)
     assert not alive, f"left behind: {[p.pid for p in alive]}"
     assert read_trace(tmp_path / "o" / "trace.jsonl"), "finished steps must be on disk"
+
+
+def test_real_robot_pose_path_matches_the_grid_path(lively_policy: Path, instance_files: list[Path],
+                                                    ros_env: dict[str, str], tmp_path: Path) -> None:
+    """Noisy simulated robots driving to their goal poses give the same episode as grid positions."""
+    test_set = instance_files[4]
+    grid = run_swarm(lively_policy, test_set, tmp_path / "grid", ros_env, "--max-steps", "10")
+    robots = run_swarm(lively_policy, test_set, tmp_path / "robots", ros_env, "--max-steps", "10",
+                       "--pose-source", "robots", "--fake-robots")
+    assert grid.returncode == 0 and robots.returncode == 0, grid.stderr + robots.stderr
+    assert read_trace(tmp_path / "robots" / "trace.jsonl") == read_trace(tmp_path / "grid" / "trace.jsonl")
+
+
+def test_monitor_records_a_rosbag_with_every_request(lively_policy: Path, instance_files: list[Path],
+                                                     ros_env: dict[str, str], tmp_path: Path) -> None:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+    done = run_swarm(lively_policy, instance_files[6], tmp_path / "o", ros_env, "--bag", "--max-steps", "8")
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msg_dir = ROOT / "msg_schemas" / "msg"
+    for name in ("Request", "Reply", "EpisodeStatus"):
+        store.register(get_types_from_msg((msg_dir / f"{name}.msg").read_text(), f"dcc_msgs/msg/{name}"))
+    requested = replies = 0
+    with AnyReader([tmp_path / "o" / "bag"], default_typestore=store) as reader:
+        for conn, _, raw in reader.messages():
+            if conn.msgtype == "dcc_msgs/msg/Request":
+                requested += bool(reader.deserialize(raw, conn.msgtype).requested)
+            elif conn.msgtype == "dcc_msgs/msg/Reply":
+                replies += 1
+    assert requested == summary["requests"] > 0
+    assert replies == summary["replies"]
