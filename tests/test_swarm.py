@@ -157,7 +157,7 @@ def test_real_robot_pose_path_matches_the_grid_path(lively_policy: Path, instanc
 def test_monitor_records_a_rosbag_with_every_request(lively_policy: Path, instance_files: list[Path],
                                                      ros_env: dict[str, str], tmp_path: Path) -> None:
     from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     done = run_swarm(lively_policy, instance_files[6], tmp_path / "o", ros_env, "--bag", "--max-steps", "8")
     assert done.returncode == 0, done.stderr
