@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)
     p.add_argument("--comm-mode", default="dcc", choices=("dcc", "rr-n2", "none"))
+    p = sub.add_parser("quick-eval", help="batched check of a checkpoint on test sets (dcc-eval is the reference)")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--test-set", type=Path, nargs="+", required=True)
+    p.add_argument("--cases", type=int, default=None, help="first N cases of each set")
+    p.add_argument("--comm-mode", default="dcc", choices=("dcc", "rr-n2", "none"))
+    p.add_argument("--num-threads", type=int, default=2)
     p = sub.add_parser("compact", help="small resumable checkpoint (model, curriculum, counters, config)")
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)
@@ -113,6 +119,21 @@ def _run(args: argparse.Namespace) -> int:
 
         export_checkpoint(args.checkpoint, args.out, args.comm_mode)
         print(f"wrote {args.out}")
+        return 0
+    if args.command == "quick-eval":
+        import torch
+
+        from dcc_core import testsets
+        from dcc_core.train.export import net_from_checkpoint
+        from dcc_core.train.quick_eval import evaluate_net
+
+        torch.set_num_threads(args.num_threads)
+        net = net_from_checkpoint(args.checkpoint)
+        for path in args.test_set:
+            cases = testsets.load(path)[:args.cases]
+            r = evaluate_net(net, cases, args.comm_mode)
+            print(f"{path.name}: cases {r['cases']} success {r['success']:.3f} avg_steps {r['avg_steps']:.1f} "
+                  f"avg_comm {r['avg_comm']:.1f} ({args.comm_mode})", flush=True)
         return 0
     if args.command == "compact":
         from dcc_core.train.export import compact_checkpoint

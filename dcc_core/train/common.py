@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcc_core.expert import expert_actions
+from dcc_core.expert import PIBTLabeler
 from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
 from dcc_core.instances import Curriculum, Setting, random_instance
 from dcc_core.model import DCCNet
@@ -108,7 +108,7 @@ class _EnvSlot:
     setting: Setting
     hidden: torch.Tensor
     recorder: EpisodeRecorder
-    expert_priority: np.ndarray
+    labeler: PIBTLabeler | None
     agent0_return: float = 0.0
 
 
@@ -123,6 +123,7 @@ class CollectorConfig:
     explore_agent0_only: bool = False
     episode_limit: int | None = None  # None = the world's default (256 up to 40x40)
     frontier_prob: float = 0.0  # chance to draw among the newest quarter of unlocked settings
+    report_to_curriculum: bool = True  # False for Ape-X actors: the driver owns the curriculum
 
 
 @dataclass
@@ -131,7 +132,8 @@ class Collector:
 
     Action choice per env step: with probability ``expert_prob`` the expert's joint action (DAgger's
     mixture), else the network's greedy action with epsilon-random replacement (agent 0 only, or each
-    agent). Every visited state is labelled with the expert's action when ``label_with_expert``.
+    agent). Every visited state is labelled with the expert's action when ``label_with_expert``: PIBT
+    (with the swap technique) run alongside the rollout, ``dcc_core.expert.PIBTLabeler``.
     """
 
     config: CollectorConfig
@@ -151,11 +153,12 @@ class Collector:
         agents, size = setting
         grid, starts, goals = random_instance(self.rng, size, agents)
         world = MAPFWorld(grid, starts, goals, max_steps=self.config.episode_limit)
-        dist = world.goal_distances[np.arange(agents), starts[:, 0], starts[:, 1]]
-        # PIBT's documented priorities without history: distance to goal / number of free cells.
-        prio = dist.astype(np.float64) / max(int((grid == 0).sum()), 1)
+        # PIBT run alongside the rollout (its running priorities break oscillations): the DAgger labeler.
+        labeler = None
+        if self.config.label_with_expert:
+            labeler = PIBTLabeler(grid, goals, dist=world.goal_distances, seed=int(self.rng.integers(2**31)))
         return _EnvSlot(world, setting, torch.zeros(agents, 256),
-                        EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), prio)
+                        EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler)
 
     @torch.no_grad()
     def step(self, net: DCCNet, expert_prob: float = 0.0, epsilons: np.ndarray | float = 0.0
@@ -188,10 +191,7 @@ class Collector:
         stats: list[EpisodeStat] = []
         for b, s in enumerate(self.slots):
             world, k = s.world, s.world.num_agents
-            labels = None
-            if self.config.label_with_expert:
-                labels = expert_actions(world.grid, world.positions, world.goals, dist=world.goal_distances,
-                                        priorities=s.expert_priority)
+            labels = None if s.labeler is None else s.labeler(world.positions)
             if labels is not None and self.rng.random() < expert_prob:
                 actions = labels.copy()
             else:
@@ -203,14 +203,14 @@ class Collector:
             result = world.step(actions)
             self.env_steps += 1
             s.agent0_return += float(result.rewards[0])
-            s.expert_priority = np.where(world.on_goal(), s.expert_priority % 1.0, s.expert_priority + 1.0)
             chunks += s.recorder.add(obs[b, :k], last_act, before, s.hidden.numpy(), requests_np[b, :k, :k],
                                      actions, result.rewards, result.done, labels)
             s.hidden = hidden_next[b, :k].clone()
             if result.done or world.t >= world.max_steps:
                 chunks += s.recorder.finish()
                 stats.append(EpisodeStat(s.setting, bool(result.done), world.t, s.agent0_return))
-                self.curriculum.report(s.setting, bool(result.done))
+                if self.config.report_to_curriculum:
+                    self.curriculum.report(s.setting, bool(result.done))
                 self.slots[b] = self._new_slot()
         return chunks, stats
 

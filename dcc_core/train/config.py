@@ -56,6 +56,8 @@ class ApexConfig:
     log_interval_s: float = 30.0
     num_threads: int = 2
     ray_address: str | None = None
+    actor_num_cpus: float = 1.0  # Ray CPU reservation per actor (spreads actors over a cluster)
+    learner_updates_per_call: int = 50  # learner updates between driver bookkeeping rounds
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 

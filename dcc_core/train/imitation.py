@@ -2,11 +2,12 @@
 
 Read top to bottom: roll out the learner (the expert's joint action replaces it with a probability beta
 that decays to 0), label every visited state with the expert's one-step action (PIBT with running
-priorities, ``dcc_core.expert.expert_actions``), aggregate the labelled chunks in a FIFO dataset, and
-train on sequences: burn-in from the stored hidden state, then truncated BPTT over ``seq_len`` steps with
-the recurrent state, both communication rounds, and the request masks the rollout's own decision causal
-unit chose (replayed, like the paper's learner). The loss is cross-entropy on Q / temperature, so
-``argmax Q`` is the imitated action and the Q gaps stay near the scale of returns for stage 2.
+priorities and the swap technique, ``dcc_core.expert.PIBTLabeler``), aggregate the labelled chunks in a
+FIFO dataset, and train on sequences: burn-in from the stored hidden state, then truncated BPTT over
+``seq_len`` steps with the recurrent state, both communication rounds, and the request masks the
+rollout's own decision causal unit chose (replayed, like the paper's learner). The loss is
+cross-entropy on Q / temperature, so ``argmax Q`` is the imitated action and the Q gaps stay near the
+scale of returns for stage 2.
 """
 
 from __future__ import annotations
