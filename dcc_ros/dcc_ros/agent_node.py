@@ -115,7 +115,7 @@ class AgentNode(Node):
         self.early: dict[tuple[int, int], list[Request | Reply]] = {}
         self.request_pubs: dict[int, rclpy.publisher.Publisher] = {}
         self.reply_pubs: dict[int, rclpy.publisher.Publisher] = {}
-        self.last_done: tuple[int, int] = (-1, -1)
+        self.last_done_step = -1  # last step of the current episode this agent acted on
 
         self.action_pub = self.create_publisher(Action, action_topic(agent_id), WRITER_QOS)
         self.marker_pub = (self.create_publisher(MarkerArray, markers_topic(agent_id), LATCHED_QOS)
@@ -154,16 +154,20 @@ class AgentNode(Node):
         except ValueError as err:
             self.drops.drop("malformed-observation", str(err))
             return
-        if self.episode_id is not None and obs.episode_id != self.episode_id:
-            self.get_logger().info(f"episode {obs.episode_id} starts: hidden state reset")
-            self.early.clear()
-        if obs.episode_id != self.episode_id or obs.step == 0:
+        if obs.episode_id != self.episode_id:
+            # A new episode (ids are random, so never compared by size): fresh memory, and only the
+            # early messages that belong to it survive.
+            if self.episode_id is not None:
+                self.get_logger().info(f"episode {obs.episode_id} starts: hidden state reset")
+            self.episode_id = obs.episode_id
             self.hidden = torch.zeros_like(self.hidden)
-        self.episode_id = obs.episode_id
-        key = (obs.episode_id, obs.step)
-        if key <= self.last_done or (self.work is not None and key <= self.work.key):
+            self.work, self.last_done_step = None, -1
+            self.early = {k: v for k, v in self.early.items() if k[0] == obs.episode_id}
+        current = self.work.obs.step if self.work is not None else self.last_done_step
+        if obs.step <= current:
             self.drops.drop("stale-observation", f"episode {obs.episode_id} step {obs.step}")
             return
+        key = (obs.episode_id, obs.step)
         started = time.monotonic()
         last_act = torch.zeros(NUM_ACTIONS)
         if obs.previous_action >= 0:
@@ -189,7 +193,7 @@ class AgentNode(Node):
         self._arm_wait(self.request_timeout)
         for early in self.early.pop(key, []):
             (self.on_request if isinstance(early, Request) else self.on_reply)(early)
-        self.early = {k: v for k, v in self.early.items() if k > key}
+        self.early = {k: v for k, v in self.early.items() if k[0] == key[0] and k[1] > key[1]}
         self._advance()
 
     # --- message intake --------------------------------------------------------------------------------
@@ -203,15 +207,15 @@ class AgentNode(Node):
             return None
         key = (msg.episode_id, msg.step)
         work = self.work
-        current = work.key if work is not None else self.last_done
-        if key > current:
-            # A neighbour may be a step ahead of our own observation; keep a bounded buffer.
+        current = work.obs.step if work is not None else self.last_done_step
+        if msg.episode_id != self.episode_id or msg.step > current:
+            # A neighbour may be a step (or an episode) ahead of our own observation: keep a bounded buffer.
             if len(self.early) < 4 and sum(map(len, self.early.values())) < 1024:
                 self.early.setdefault(key, []).append(msg)
             else:
                 self.drops.drop(f"{kind}-too-early", f"episode {msg.episode_id} step {msg.step}")
             return None
-        if work is None or key != work.key or work.done:
+        if work is None or msg.step != work.obs.step or work.done:
             self.drops.drop(f"{kind}-stale", f"episode {msg.episode_id} step {msg.step}")
             return None
         if msg.sender_id not in work.neighbours:
@@ -313,7 +317,7 @@ class AgentNode(Node):
         self.wait_timer.cancel()
         work.done = True
         self.hidden = hidden_next
-        self.last_done = work.key
+        self.last_done_step = work.obs.step
         out = Action()
         out.header.stamp = self.get_clock().now().to_msg()
         out.episode_id, out.step, out.agent_id = work.obs.episode_id, work.obs.step, self.agent_id

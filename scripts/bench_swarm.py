@@ -1,0 +1,138 @@
+#!/usr/bin/env python
+"""Benchmark the decentralized swarm against the in-process per-agent rollout of the same policy.
+
+For each N (agent processes, one instance each, the project's 40x40 test set case 0) and comm mode:
+median / p95 wall time per step, start-up time until every peer is matched, memory per agent process
+(PSS, sampled while the episode runs), requests / messages / bytes per step; and, in the same run, the
+in-process per-agent rollout (`dcc-eval --form per-agent`) of the same policy and instance as the
+baseline. Prints a markdown table and writes it (and the JSON rows) next to --out.
+
+    .venv/bin/python scripts/bench_swarm.py --agents 4 8 16 32 64 --modes dcc rr-n2 --max-steps 64
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = ROOT / ".venv" / "bin"
+
+
+def sample_pss(root_pid: int, stop: threading.Event, samples: dict[int, float]) -> None:
+    """Peak PSS (MiB) of every agent process under the launcher."""
+    try:
+        launcher = psutil.Process(root_pid)
+    except psutil.NoSuchProcess:
+        return
+    while not stop.is_set():
+        try:
+            for child in launcher.children(recursive=True):
+                if "dcc_ros.agent_node" not in " ".join(child.cmdline()):
+                    continue
+                pss = child.memory_full_info().pss / 2**20
+                samples[child.pid] = max(samples.get(child.pid, 0.0), pss)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            pass
+        stop.wait(1.0)
+
+
+def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_process: int, out: Path,
+              env: dict[str, str]) -> dict:
+    cmd = [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
+           "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
+           "--out", str(out), "--quiet", "--start-timeout", "300"]
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    stop, pss = threading.Event(), {}
+    sampler = threading.Thread(target=sample_pss, args=(proc.pid, stop, pss), daemon=True)
+    sampler.start()
+    output, _ = proc.communicate(timeout=1800)
+    stop.set()
+    sampler.join()
+    if proc.returncode != 0:
+        raise RuntimeError(f"dcc-swarm failed ({proc.returncode}): {output[-2000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    steps = max(summary["steps"], 1)
+    return {"success": summary["success"], "steps": summary["steps"],
+            "step_ms_median": summary["step_time_ms"]["median"], "step_ms_p95": summary["step_time_ms"]["p95"],
+            "matched_after_s": summary.get("start_wait_s", 0.0), "wall_s": round(time.monotonic() - t0, 1),
+            "pss_mib_per_agent_process": round(statistics.median(pss.values()), 1) if pss else None,
+            "requests_per_step": round(summary["requests"] / steps, 2),
+            "messages_per_step": round(summary["messages"] / steps, 2),
+            "bytes_per_step": round(summary["bytes"] / steps, 1), "timeouts": summary["timeouts"]}
+
+
+def in_process_ms_per_step(policy: Path, test_set: Path, mode: str, max_steps: int, trace: Path) -> float:
+    """Wall time per step of the in-process per-agent rollout (one thread), same policy and instance."""
+    cmd = [str(BIN / "dcc-eval"), "--policy", str(policy), "--test-set", str(test_set), "--cases", "1",
+           "--comm-mode", mode, "--form", "per-agent", "--max-steps", str(max_steps), "--workers", "1",
+           "--no-progress", "--trace", str(trace)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    t0 = time.monotonic()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    elapsed = time.monotonic() - t0
+    if done.returncode != 0:
+        raise RuntimeError(done.stderr)
+    steps = sum(1 for _ in trace.open())
+    # Subtract interpreter + policy start-up, measured by the same command on a 1-step run.
+    cmd_1 = [c if c != str(max_steps) else "1" for c in cmd]
+    t1 = time.monotonic()
+    subprocess.run(cmd_1, env=env, capture_output=True, text=True)
+    startup = time.monotonic() - t1
+    return max(elapsed - startup, 0.0) * 1e3 / max(steps - 1, 1)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy", type=Path, default=ROOT / "models" / "dcc_policy.pt")
+    ap.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16, 32, 64])
+    ap.add_argument("--modes", nargs="+", default=["dcc", "rr-n2"])
+    ap.add_argument("--max-steps", type=int, default=64)
+    ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
+    args = ap.parse_args()
+    if not args.policy.is_file():
+        print(f"bench_swarm: policy {args.policy} does not exist", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", "42"))
+    rows = []
+    for n in args.agents:
+        test_set = ROOT / "data" / "testsets" / f"40length_{n}agents_0.3density.pth.gz"
+        for mode in args.modes:
+            with tempfile.TemporaryDirectory() as tmp:
+                swarm = run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
+                                  Path(tmp) / "swarm", env)
+                baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps, Path(tmp) / "t.jsonl")
+            row = {"agents": n, "mode": mode, **swarm, "in_process_ms_per_step": round(baseline, 2),
+                   "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    header = ("| N | mode | steps | step ms median | p95 | in-process ms | ratio | matched after s | PSS MiB/process "
+              "| requests/step | messages/step | bytes/step | timeouts |")
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for r in rows:
+        lines.append(f"| {r['agents']} | {r['mode']} | {r['steps']} | {r['step_ms_median']:.1f} | {r['step_ms_p95']:.1f} "
+                     f"| {r['in_process_ms_per_step']:.1f} | {r['ratio']} | {r['matched_after_s']:.1f} "
+                     f"| {r['pss_mib_per_agent_process']} | {r['requests_per_step']} | {r['messages_per_step']} "
+                     f"| {r['bytes_per_step']} | {r['timeouts']} |")
+    table = "\n".join(lines)
+    print(table)
+    (args.out / "bench_swarm.md").write_text(table + "\n")
+    (args.out / "bench_swarm.json").write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
