@@ -30,7 +30,7 @@ from rclpy.node import Node
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dcc_core.grid import NUM_ACTIONS
-from dcc_core.policy import load_any_policy
+from dcc_core.policy import configure_determinism, load_any_policy
 
 from .common import (
     COMMANDED_TOPIC,
@@ -392,7 +392,9 @@ def parse_ids(text: str) -> list[int]:
 def main(argv: list[str] | None = None) -> int:
     """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`."""
     rclpy.init(args=argv)
-    torch.set_num_threads(1)  # one agent = one robot's CPU share; also keeps results thread-count free
+    # One thread and deterministic kernels: bit-identical to the in-process per-agent rollout.
+    configure_determinism(1)
+    torch.set_grad_enabled(False)
     host = rclpy.create_node("dcc_agent_host", start_parameter_services=False)
     # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
     host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
