@@ -126,7 +126,10 @@ class FinetuneConfig:
     checkpoint_interval_s: float = 240.0
     log_interval_s: float = 30.0
     num_threads: int = 2
-    init_from: str | None = None  # checkpoint or state_dict to start from (imitation weights)
+    init_from: str | None = None  # checkpoint to start from (imitation weights)
+    # Imitation leaves Q's level (the state head) untrained: fit the heads alone first, so the first large
+    # TD errors do not wash through the encoder and the communication layers.
+    heads_only_updates: int = 300
     frontier_prob: float = 0.25
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=16384, burn_in=8))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)

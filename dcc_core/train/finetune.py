@@ -50,6 +50,7 @@ class FinetuneTrainer:
         net.obs_encoder.to(memory_format=torch.channels_last)
         self.learner = QLearner(net, c.gamma, c.replay.n_step, c.lr, c.lr_milestones, c.lr_gamma, c.grad_clip,
                                 c.target_update_interval, c.learn_agent0_only)
+        self.learner.heads_only_updates = c.heads_only_updates
         r = c.replay
         self.replay = PrioritizedSequenceReplay(r.capacity, r.chunk_len, r.burn_in, r.n_step, r.max_agents,
                                                 r.hidden_size, r.alpha, r.beta, r.priority_eps, seed=c.seed)

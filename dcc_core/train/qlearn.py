@@ -35,6 +35,7 @@ class QLearner:
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(lr_milestones), lr_gamma)
         self.updates = 0
+        self.heads_only_updates = 0  # the first this-many updates train only the adv/state heads
 
     def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """TD errors (B, W, n) and the mask of learned (step, agent) entries."""
@@ -58,6 +59,10 @@ class QLearner:
         loss = (weights * td.pow(2) * maskf).sum() / maskf.sum().clamp(min=1.0)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if self.updates < self.heads_only_updates:
+            for name, p in self.net.named_parameters():
+                if not name.startswith(("adv.", "state.")):
+                    p.grad = None  # Adam skips parameters without a gradient
         grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
         self.optimizer.step()
         self.scheduler.step()

@@ -1,0 +1,51 @@
+"""In-process Q-learning fine-tuning: the paper's update runs, priorities and the target follow, and a
+checkpoint (with its replay) resumes to the same next update."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dcc_core.instances import CurriculumConfig
+from dcc_core.train.config import FinetuneConfig, ReplayConfig
+from dcc_core.train.finetune import FinetuneTrainer
+
+
+def _tiny_config() -> FinetuneConfig:
+    return FinetuneConfig(num_envs=3, batch_size=4, learn_len=4, learning_starts=32, target_update_interval=3,
+                          heads_only_updates=1,
+                          num_threads=1, replay=ReplayConfig(capacity=512, chunk_len=8, burn_in=2, n_step=2,
+                                                             max_agents=3),
+                          curriculum=CurriculumConfig(start_agents=2, start_size=10, max_agents=3, max_size=15))
+
+
+def test_updates_move_priorities_and_sync_the_target():
+    trainer = FinetuneTrainer(_tiny_config())
+    trainer.collect(40)
+    assert len(trainer.replay) >= 32
+    before = trainer.replay.tree.tree.copy()
+    for _ in range(2):
+        metrics = trainer.update()
+        assert np.isfinite(metrics["loss"]) and metrics["td_abs"] > 0
+    assert not np.array_equal(before, trainer.replay.tree.tree)
+    net, target = trainer.learner.net.state_dict(), trainer.learner.target.state_dict()
+    assert any(not torch.equal(net[k], target[k]) for k in net)  # 2 updates, target refreshed every 3
+    trainer.update()
+    net, target = trainer.learner.net.state_dict(), trainer.learner.target.state_dict()
+    assert all(torch.equal(net[k], target[k]) for k in net)
+
+
+def test_resume_gives_the_same_next_update(tmp_path):
+    config = _tiny_config()
+    first = FinetuneTrainer(config)
+    first.collect(30)
+    first.update()
+    torch.save(first.state_dict(with_replay=True), tmp_path / "ckpt.pt")
+    first.update()
+    resumed = FinetuneTrainer(config)
+    resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
+    resumed.update()
+    for (name, a), b in zip(first.learner.net.state_dict().items(), resumed.learner.net.state_dict().values(),
+                            strict=True):
+        assert torch.equal(a, b), name
+    assert resumed.learner.updates == first.learner.updates == 2
