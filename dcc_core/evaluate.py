@@ -36,7 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from dcc_core import expert, testsets
-from dcc_core.grid import ACTIONS, OBS_SHAPE, STAY, UNREACHABLE
+from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, default_max_steps
 
@@ -111,19 +111,17 @@ class LearnedPolicy:
     def __init__(self, path: str, comm_mode: str | None, form: str | None) -> None:
         import torch  # only learned policies need torch; keeps the built-ins light in every worker
 
-        from dcc_core import policy as policy_module
+        from dcc_core.policy import configure_determinism, load_policy, per_agent_step
 
-        try:
-            self.policy = policy_module.load_policy(path)
-        except (RuntimeError, OSError) as error:  # torch.jit.load's errors for a file that is no policy
-            raise ValueError(f"cannot load policy {path}: {str(error).splitlines()[0]}") from None
-        obs_shape = tuple(int(s) for s in self.policy.obs_shape)
-        if obs_shape != OBS_SHAPE:
-            raise ValueError(f"policy {path} expects observations of shape {obs_shape}, the world gives {OBS_SHAPE}")
+        # One intra-op thread (one process per core already) and deterministic kernels, so a trace
+        # matches the ROS swarm's bit for bit. load_policy rejects a file that is no policy, or one
+        # whose observation shape or format version differs from this world's, with a one-line error.
+        configure_determinism(1)
+        self.policy = load_policy(path)
         self.comm_mode = comm_mode or str(self.policy.comm_mode)
         self.form = form or "batched"
         self._torch = torch
-        self._run_per_agent = policy_module.run_per_agent if self.form == "per-agent" else None
+        self._per_agent_step = per_agent_step if self.form == "per-agent" else None
         self._hidden = None
 
     def reset(self, world: MAPFWorld) -> None:
@@ -135,10 +133,10 @@ class LearnedPolicy:
         inputs = (torch.from_numpy(obs).float(), torch.from_numpy(last_action),
                   torch.from_numpy(world.positions), self._hidden, self.comm_mode)
         with torch.inference_mode():
-            if self._run_per_agent is None:
+            if self._per_agent_step is None:
                 actions, _q, requests, self._hidden = self.policy.step_batched(*inputs)
             else:
-                actions, _q, requests, self._hidden = self._run_per_agent(self.policy, *inputs)
+                actions, _q, requests, self._hidden = self._per_agent_step(self.policy, *inputs)
         return actions.numpy().astype(np.int64), requests.numpy().astype(np.int64).reshape(-1, 2)
 
 
@@ -183,10 +181,10 @@ class CaseResult:
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
-             record_trace: bool = False) -> CaseResult:
-    """Play one case until every agent is on its goal or the step limit."""
+             record_trace: bool = False, max_steps: int | None = None) -> CaseResult:
+    """Play one case until every agent is on its goal or the step limit (default: the paper's)."""
     started = time.perf_counter()
-    world = MAPFWorld(grid, starts, goals)
+    world = MAPFWorld(grid, starts, goals, max_steps)
     trace: list[TraceStep] | None = [] if record_trace else None
     try:
         policy.reset(world)
@@ -210,17 +208,13 @@ _worker_policy: EpisodePolicy | None = None
 
 def _init_worker(spec: PolicySpec) -> None:
     global _worker_policy
-    if not spec.builtin:
-        import torch
-
-        torch.set_num_threads(1)  # one process per core already
     _worker_policy = make_policy(spec)
 
 
-def _run_task(task: tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool]) -> tuple[int, CaseResult]:
-    set_index, case, grid, starts, goals, record_trace = task
+def _run_task(task: tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool, int | None]) -> tuple[int, CaseResult]:
+    set_index, *case_args = task
     assert _worker_policy is not None
-    return set_index, run_case(_worker_policy, case, grid, starts, goals, record_trace)
+    return set_index, run_case(_worker_policy, *case_args)
 
 
 @dataclass(frozen=True)
@@ -242,7 +236,7 @@ class TestSet:
 
 
 def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec,
-              comm_mode: str, form: str | None) -> dict:
+              comm_mode: str, form: str | None, max_steps: int | None = None) -> dict:
     """The JSON record of one test set; key names up to ``avg_requests`` are a contract."""
     parsed = testsets.parse_testset_filename(test_set.path)
     density = parsed[2] if parsed else float(np.mean([c[0].mean() for c in test_set.cases]))
@@ -258,7 +252,7 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
         "map_size": test_set.map_size,
         "num_agents": test_set.num_agents,
         "density": density,
-        "max_steps": default_max_steps(test_set.map_size),
+        "max_steps": max_steps or default_max_steps(test_set.map_size),
         "successes": int(sum(r.success for r in results)),
         "avg_case_s": float(np.mean([r.compute_s for r in results])),
         "per_case": [{"case": r.case, "success": r.success, "steps": r.steps, "requests": r.requests}
@@ -308,14 +302,16 @@ def trace_paths(trace: Path, sets: Sequence[TestSet]) -> list[Path]:
 
 
 def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Path | None = None,
-             progress: bool = True) -> list[dict]:
-    """Run every case of every set; return one summary record per set."""
+             progress: bool = True, max_steps: int | None = None) -> list[dict]:
+    """Run every case of every set; return one summary record per set.
+
+    ``max_steps`` overrides the paper's step limit (256 on maps up to 40x40, 386 beyond)."""
     from tqdm import tqdm
 
     probe = make_policy(spec)  # fails fast (unknown name, bad file) before any worker starts
     comm_mode = "none" if spec.builtin else probe.comm_mode
     form = None if spec.builtin else probe.form
-    tasks = [(k, i, *case, trace is not None) for k, s in enumerate(sets) for i, case in enumerate(s.cases)]
+    tasks = [(k, i, *case, trace is not None, max_steps) for k, s in enumerate(sets) for i, case in enumerate(s.cases)]
     writers = None
     if trace is not None:
         writers = []
@@ -346,7 +342,7 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
             pool.terminate()
         for writer in writers or []:
             writer.close()
-    return [summarize(s, results[k], spec, comm_mode, form) for k, s in enumerate(sets)]
+    return [summarize(s, results[k], spec, comm_mode, form, max_steps) for k, s in enumerate(sets)]
 
 
 class _OneLineErrorParser(argparse.ArgumentParser):
@@ -386,6 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1, help="processes")
     parser.add_argument("--expert-time-limit", type=_positive_float, default=10.0,
                         help="seconds the expert may plan each case (default 10)")
+    parser.add_argument("--max-steps", type=_positive_int,
+                        help="step limit per case (default the paper's: 256 up to 40x40 maps, 386 beyond)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -410,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--comm-mode and --form apply to learned policies, not to the built-in {spec.name!r}")
     try:
         sets = load_sets(args.test_set, args.cases)
-        records = evaluate(spec, sets, args.workers, args.trace, progress=not args.no_progress)
+        records = evaluate(spec, sets, args.workers, args.trace, not args.no_progress, args.max_steps)
     except (ValueError, OSError) as error:
         message = f"{error.filename}: {error.strerror}" if isinstance(error, OSError) and error.strerror else error
         print(f"dcc-eval: error: {message}", file=sys.stderr)

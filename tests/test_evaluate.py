@@ -6,6 +6,7 @@ import json
 import pickle
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -179,6 +180,7 @@ def run_main(capsys: pytest.CaptureFixture, args: list[str]) -> tuple[int, str]:
         (["--policy", "follow", "--test-set", "{set}", "--cases", "two"], "expected a positive integer"),
         (["--policy", "follow", "--test-set", "{set}", "--cases", "99"], "--cases 99 exceeds the 4 cases"),
         (["--policy", "follow", "--test-set", "{set}", "--comm-mode", "dcc"], "apply to learned policies"),
+        (["--policy", "{bad}", "--test-set", "{set}"], "is not a TorchScript policy file"),
         (["--policy", "follow", "--test-set", "{bad}"], "case 0: start of agent 0"),
     ],
 )
@@ -200,3 +202,112 @@ def test_bad_input_from_the_console_script_has_no_traceback(tiny_sets: list[Path
     assert done.returncode != 0
     assert done.stderr.strip().count("\n") == 0 and "Traceback" not in done.stderr
     assert "unknown policy 'nobody'" in done.stderr
+
+
+# ---------------------------------------------------------------- learned policies (TorchScript)
+
+
+@pytest.fixture(scope="module")
+def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A randomly initialised exported policy whose agents move and request each other."""
+    from dcc_core.model import DCCNet, make_lively
+    from dcc_core.policy import export_policy
+
+    return export_policy(make_lively(DCCNet(), seed=3), tmp_path_factory.mktemp("policy") / "lively.pt")
+
+
+@pytest.fixture(scope="module")
+def crowded_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # Many agents on a small map, so that every agent has neighbours in view.
+    return make_set(tmp_path_factory.mktemp("crowded"), 10, 12, 2, seed=7)
+
+
+LEARNED_MAX_STEPS = 24  # untrained agents never finish: a short limit keeps these tests quick
+
+
+def run_learned(policy: Path, test_set: Path, out: Path, *extra: str) -> tuple[dict, list[dict]]:
+    code = evaluate.main(["--policy", str(policy), "--test-set", str(test_set), "--json", str(out.with_suffix(".json")),
+                          "--trace", str(out.with_suffix(".jsonl")), "--workers", "1", "--no-progress",
+                          "--max-steps", str(LEARNED_MAX_STEPS), *extra])
+    assert code == 0
+    return json.loads(out.with_suffix(".json").read_text()), read_trace(out.with_suffix(".jsonl"))
+
+
+def neighbours_in_view(positions: list[list[int]]) -> list[list[int]]:
+    p = np.array(positions)
+    return [[j for j in range(len(p)) if j != i and np.abs(p[j] - p[i]).max() <= 4] for i in range(len(p))]
+
+
+def test_learned_policy_comm_modes(tmp_path: Path, lively_policy: Path, crowded_set: Path) -> None:
+    cases = testsets.load(crowded_set)
+    for mode in ("dcc", "rr-n2", "none"):
+        record, lines = run_learned(lively_policy, crowded_set, tmp_path / mode, "--comm-mode", mode)
+        assert CONTRACT_KEYS <= set(record) and record["comm_mode"] == mode and record["form"] == "batched"
+        assert record["max_steps"] == LEARNED_MAX_STEPS
+        assert all(c["steps"] == LEARNED_MAX_STEPS for c in record["per_case"] if not c["success"])
+        assert record["avg_requests"] == pytest.approx(np.mean([len(line["requests"]) for line in lines]) *
+                                                       len(lines) / len(cases))
+        for line in lines:
+            in_view = neighbours_in_view(line["positions"])
+            assert line["requests"] == sorted(line["requests"])
+            assert all(j in in_view[i] for i, j in line["requests"])  # only FOV neighbours are asked
+            if mode == "rr-n2":  # each agent asks its two nearest neighbours in view
+                assert len(line["requests"]) == sum(min(2, len(nbrs)) for nbrs in in_view)
+            if mode == "none":
+                assert line["requests"] == []
+        if mode == "dcc":
+            assert record["avg_requests"] > 0, "the lively policy should request someone"
+        for k, case in enumerate(cases):  # the traced actions replay in the world
+            world = MAPFWorld(*case)
+            for line in (line for line in lines if line["case"] == k):
+                assert line["positions"] == world.positions.tolist()
+                world.step(line["actions"])
+
+
+def test_per_agent_form_gives_the_batched_trace(tmp_path: Path, lively_policy: Path, crowded_set: Path) -> None:
+    batched, batched_lines = run_learned(lively_policy, crowded_set, tmp_path / "b", "--cases", "1")
+    per_agent, per_agent_lines = run_learned(lively_policy, crowded_set, tmp_path / "p", "--cases", "1",
+                                             "--form", "per-agent")
+    assert per_agent["form"] == "per-agent" and batched["form"] == "batched"
+    assert per_agent["per_case"] == batched["per_case"]
+    assert per_agent_lines == batched_lines
+
+
+def test_learned_policy_starts_from_zero_state(lively_policy: Path, crowded_set: Path) -> None:
+    policy = evaluate.LearnedPolicy(str(lively_policy), None, None)
+    assert policy.comm_mode == "dcc"  # the policy file's own mode by default
+    world = MAPFWorld(*testsets.load(crowded_set)[0])
+    policy.reset(world)
+    policy.act(world)
+    assert policy._hidden.abs().sum() > 0
+    policy.reset(MAPFWorld(*testsets.load(crowded_set)[1]))
+    assert policy._hidden.shape == (12, 256) and not policy._hidden.any()
+
+
+def test_learned_policy_in_worker_processes(tmp_path: Path, lively_policy: Path, crowded_set: Path) -> None:
+    out = tmp_path / "pool.json"
+    done = dcc_eval("--policy", str(lively_policy), "--test-set", str(crowded_set), "--workers", "2",
+                    "--json", str(out), "--trace", str(tmp_path / "pool.jsonl"), "--max-steps", str(LEARNED_MAX_STEPS))
+    assert done.returncode == 0, done.stderr
+    in_process, lines = run_learned(lively_policy, crowded_set, tmp_path / "one")
+    assert json.loads(out.read_text())["per_case"] == in_process["per_case"]
+    assert read_trace(tmp_path / "pool.jsonl") == lines
+
+
+def test_policy_with_another_observation_shape_is_rejected(tmp_path: Path, lively_policy: Path,
+                                                           tiny_sets: list[Path], capsys) -> None:
+    import torch
+
+    from dcc_core.policy import METADATA_FILE
+
+    extra = {METADATA_FILE: ""}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit.load's deprecation notice
+        module = torch.jit.load(str(lively_policy), _extra_files=extra)
+    metadata = json.loads(extra[METADATA_FILE])
+    metadata["obs_shape"] = [6, 11, 11]
+    other = tmp_path / "other_shape.pt"
+    module.save(str(other), _extra_files={METADATA_FILE: json.dumps(metadata)})
+    code, err = run_main(capsys, ["--policy", str(other), "--test-set", str(tiny_sets[0])])
+    assert code != 0 and err.count("\n") == 1
+    assert "expects observations of shape [6, 11, 11]" in err
