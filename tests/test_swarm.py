@@ -131,7 +131,8 @@ def test_sigint_to_launcher_leaves_no_process_behind(lively_policy: Path, instan
                             env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     launcher = psutil.Process(proc.pid)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (tmp_path / "o" / "trace.jsonl").exists():
+    trace = tmp_path / "o" / "trace.jsonl"
+    while time.monotonic() < deadline and not (trace.exists() and trace.stat().st_size > 0):
         time.sleep(0.2)
     children = launcher.children(recursive=True)
     assert len(children) >= 10, "monitor, 8 agents and the simulator should be running"

@@ -39,16 +39,25 @@ class StepCounts:
     pairs: list[list[int]] = field(default_factory=list)
 
 
+def msg_definitions_dir() -> Path:
+    """The installed dcc_msgs .msg files: via the ament index when ROS is sourced, else the venv prefix."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("dcc_msgs")) / "msg"
+    except (LookupError, OSError):  # no AMENT_PREFIX_PATH (PyPI wheels): look in the venv
+        return Path(sys.prefix) / "share" / "dcc_msgs" / "msg"
+
+
 class BagRecorder:
     """Writes raw CDR messages to a rosbag2 (sqlite3) with the dcc_msgs definitions embedded."""
 
     def __init__(self, path: Path, topics: list[tuple[str, str]]) -> None:
-        from ament_index_python.packages import get_package_share_directory
         from rosbags.rosbag2 import Writer
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
         store = get_typestore(Stores.ROS2_JAZZY)
-        share = Path(get_package_share_directory("dcc_msgs")) / "msg"
+        share = msg_definitions_dir()
         for name in ("Request", "Reply", "EpisodeStatus"):
             store.register(get_types_from_msg((share / f"{name}.msg").read_text(), f"dcc_msgs/msg/{name}"))
         self.writer = Writer(path, version=8)
