@@ -2,7 +2,7 @@
 
     dcc-eval --policy PATH|expert|follow --test-set FILE [FILE ...] [--cases N]
              [--comm-mode dcc|rr-n2|none] [--form batched|per-agent] [--json OUT] [--trace OUT.jsonl]
-             [--workers K] [--expert-time-limit S]
+             [--workers K] [--max-steps T] [--expert-time-limit S] [--no-progress]
 
 Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
 maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
@@ -41,7 +41,7 @@ from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, default_max_steps
 
 BUILTIN_POLICIES = ("expert", "follow")
-COMM_MODES = ("dcc", "rr-n2", "none")
+COMM_MODES = ("dcc", "rr-n2", "none")  # = dcc_core.model.COMM_MODES; not imported, it would pull in torch
 FORMS = ("batched", "per-agent")
 NO_REQUESTS = np.zeros((0, 2), dtype=np.int64)
 
@@ -282,8 +282,11 @@ def plot(records: Sequence[dict], path: Path) -> None:
         label = f"{map_size}x{map_size}"
         ax_success.plot(agents, [r["success_rate"] for r in rows], marker="o", label=label)
         ax_steps.plot(agents, [r["avg_steps"] for r in rows], marker="o", label=label)
+    agent_counts = sorted({r["num_agents"] for r in records})
     for ax, ylabel in ((ax_success, "success rate"), (ax_steps, "average steps")):
         ax.set_xscale("log", base=2)
+        ax.set_xticks(agent_counts, [str(n) for n in agent_counts])
+        ax.minorticks_off()
         ax.set_xlabel("agents")
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
