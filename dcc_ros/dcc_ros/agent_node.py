@@ -27,6 +27,7 @@ from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from std_msgs.msg import Bool
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dcc_core.grid import NUM_ACTIONS
@@ -47,6 +48,7 @@ from .common import (
     inbox_qos,
     markers_topic,
     observation_topic,
+    ready_topic,
     reply_topic,
     request_topic,
     vector_of,
@@ -89,6 +91,7 @@ class AgentConfig:
     publish_markers: bool = False
     resolution: float = 1.0
     publish_goal_pose: bool = False  # real robots: relay the commanded cell as this robot's goal pose
+    inbox_readers: int = 1  # readers each inbox publisher must match before "ready" (2: the peer and a monitor)
 
 
 class AgentNode(Node):
@@ -126,6 +129,9 @@ class AgentNode(Node):
             self.create_subscription(PoseArray, COMMANDED_TOPIC, self.on_commanded, LATCHED_QOS)
         self.create_subscription(Request, request_topic(agent_id), self.on_request, inbox_qos(self.best_effort))
         self.create_subscription(Reply, reply_topic(agent_id), self.on_reply, inbox_qos(self.best_effort))
+        self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
+        self.inbox_readers = config.inbox_readers
+        self.ready_timer = self.create_timer(0.2, self.check_ready)
         # One timer bounds every wait; it is re-armed when a wait starts and cancelled when it ends.
         self.wait_timer = self.create_timer(max(self.request_timeout, 1e-3), self.on_wait_timeout)
         self.wait_timer.cancel()
@@ -143,6 +149,16 @@ class AgentNode(Node):
             if j != self.agent_id:
                 self._publisher(self.request_pubs, Request, request_topic, j)
                 self._publisher(self.reply_pubs, Reply, reply_topic, j)
+
+    def check_ready(self) -> None:
+        """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
+        if self.action_pub.get_subscription_count() < 1:
+            return
+        for pub in (*self.request_pubs.values(), *self.reply_pubs.values()):
+            if pub.get_subscription_count() < self.inbox_readers:
+                return
+        self.ready_timer.cancel()
+        self.ready_pub.publish(Bool(data=True))
 
     # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
     def on_observation(self, msg: Observation) -> None:

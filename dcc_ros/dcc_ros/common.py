@@ -48,6 +48,11 @@ def reply_topic(agent_id: int) -> str:
     return f"{agent_ns(agent_id)}/dcc/reply"
 
 
+def ready_topic(agent_id: int) -> str:
+    """std_msgs/Bool, latched: true once every endpoint of the agent is matched (the start barrier)."""
+    return f"{agent_ns(agent_id)}/dcc/ready"
+
+
 def markers_topic(agent_id: int) -> str:
     return f"{agent_ns(agent_id)}/dcc/markers"
 
@@ -68,11 +73,11 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
 # before discovery matched it is still delivered on match. Depth covers every writer of one step.
 INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
-WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4, reliability=ReliabilityPolicy.RELIABLE,
+WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 BEST_EFFORT_INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
                                    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-BEST_EFFORT_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4,
+BEST_EFFORT_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
                                     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)

@@ -23,6 +23,7 @@ from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from std_msgs.msg import Bool
 
 from dcc_core.grid import NUM_ACTIONS, STAY
 from dcc_core.trace import TraceWriter
@@ -43,7 +44,7 @@ from .common import (
     encode_observation,
     observation_topic,
     point_to_cell,
-    request_topic,
+    ready_topic,
     robot_pose_topic,
 )
 from .instance_source import load_instance
@@ -127,6 +128,9 @@ class SimNode(Node):
             for i in range(self.n):
                 self.create_subscription(PoseStamped, robot_pose_topic(i), lambda m, i=i: self.on_robot_pose(i, m),
                                          EVENT_QOS)
+        self.ready: set[int] = set()
+        for i in range(self.n):
+            self.create_subscription(Bool, ready_topic(i), lambda m, i=i: m.data and self.ready.add(i), LATCHED_QOS)
         self.action_subs = [self.create_subscription(Action, action_topic(i), lambda m, i=i: self.on_action(i, m),
                                                      WRITER_QOS) for i in range(self.n)]
 
@@ -157,10 +161,8 @@ class SimNode(Node):
                 return False
         if self.pose_source == "robots" and len(self.robot_cells) < self.n:
             return False
-        if self.wait_for_peers and self.n > 1:
-            # Every agent pre-creates its inbox publishers to all others: wait until discovery shows them.
-            return all(self.count_publishers(request_topic(i)) >= self.n - 1 for i in range(self.n))
-        return True
+        # Each agent reports ready once its own writers see their readers (peers and monitor).
+        return not self.wait_for_peers or len(self.ready) == self.n
 
     def try_start(self) -> None:
         waited = time.monotonic() - self.created

@@ -111,13 +111,13 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
            "max_steps": args.max_steps, "episodes": args.episodes, "step_deadline_s": args.step_deadline,
            "start_timeout_s": args.start_timeout, "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
-           "wait_for_peers": n <= 32, "pose_source": args.pose_source}
+           "wait_for_peers": True, "pose_source": args.pose_source}
     monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
                "best_effort": args.best_effort}
     agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
               "best_effort": args.best_effort, "publish_markers": args.markers,
-              "precreate_publishers": n <= 32, "publish_goal_pose": args.pose_source == "robots"}
+              "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots"}
     robots = {"num_agents": n, "seed": args.seed}
     files = {}
     for name, params in (("dcc_sim", sim), ("dcc_monitor", monitor), ("/**", agents), ("dcc_fake_robots", robots)):
