@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import rclpy
 import torch
-from dcc_msgs.msg import Action, Observation, Reply, Request
+from dcc_msgs.msg import Action, EpisodeStatus, Observation, Reply, Request
 from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -37,6 +37,7 @@ from .common import (
     COMMANDED_TOPIC,
     LATCHED_QOS,
     MESSAGE_SIZE,
+    STATUS_TOPIC,
     WRITER_QOS,
     AgentObservation,
     DropCounter,
@@ -51,7 +52,10 @@ from .common import (
     ready_topic,
     reply_topic,
     request_topic,
+    sign,
+    swarm_key,
     vector_of,
+    verify,
     writer_qos,
 )
 
@@ -91,6 +95,10 @@ class AgentConfig:
     publish_markers: bool = False
     resolution: float = 1.0
     publish_goal_pose: bool = False  # real robots: relay the commanded cell as this robot's goal pose
+    # Fault injection on this agent's incoming protocol messages (tests, robustness studies).
+    inject_drop_rate: float = 0.0
+    inject_delay_s: float = 0.0
+    inject_seed: int = 0
     inbox_readers: int = 1  # readers each inbox publisher must match before "ready" (2: the peer and a monitor)
 
 
@@ -112,6 +120,13 @@ class AgentNode(Node):
         self.resolution = config.resolution
 
         self.drops = DropCounter(self.get_logger())
+        self.key = swarm_key()
+        self.lost_peers: set[int] = set()
+        self.drop_rate, self.delay_s = config.inject_drop_rate, config.inject_delay_s
+        if not 0.0 <= self.drop_rate < 1.0 or self.delay_s < 0.0:
+            raise ValueError("inject_drop_rate must be in [0, 1) and inject_delay_s >= 0")
+        self.inject_rng = np.random.default_rng([config.inject_seed, agent_id])
+        self.injected = 0
         self.hidden = torch.zeros(int(policy.hidden_size))
         self.episode_id: int | None = None
         self.work: StepWork | None = None
@@ -127,8 +142,11 @@ class AgentNode(Node):
         if config.publish_goal_pose:
             self.goal_pub = self.create_publisher(PoseStamped, goal_pose_topic(agent_id), LATCHED_QOS)
             self.create_subscription(PoseArray, COMMANDED_TOPIC, self.on_commanded, LATCHED_QOS)
-        self.create_subscription(Request, request_topic(agent_id), self.on_request, inbox_qos(self.best_effort))
-        self.create_subscription(Reply, reply_topic(agent_id), self.on_reply, inbox_qos(self.best_effort))
+        self.create_subscription(Request, request_topic(agent_id), lambda m: self.inject(m, self.on_request),
+                                 inbox_qos(self.best_effort))
+        self.create_subscription(Reply, reply_topic(agent_id), lambda m: self.inject(m, self.on_reply),
+                                 inbox_qos(self.best_effort))
+        self.create_subscription(EpisodeStatus, STATUS_TOPIC, self.on_status, LATCHED_QOS)
         self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
         self.inbox_readers = config.inbox_readers
         self.ready_timer = self.create_timer(0.2, self.check_ready)
@@ -150,6 +168,30 @@ class AgentNode(Node):
                 self._publisher(self.request_pubs, Request, request_topic, j)
                 self._publisher(self.reply_pubs, Reply, reply_topic, j)
 
+    def inject(self, msg: Request | Reply, handler) -> None:  # noqa: ANN001
+        """The transport's fault injector: drop or delay incoming protocol messages as configured."""
+        if self.drop_rate and self.inject_rng.random() < self.drop_rate:
+            self.injected += 1
+            return
+        if self.delay_s:
+            timer = None
+
+            def deliver() -> None:
+                timer.cancel()
+                self.destroy_timer(timer)
+                handler(msg)
+
+            timer = self.create_timer(self.delay_s, deliver)
+            return
+        handler(msg)
+
+    def on_status(self, msg: EpisodeStatus) -> None:
+        """Lost peers (declared by the simulator) are not waited for."""
+        if msg.episode_id == self.episode_id:
+            self.lost_peers = set(msg.lost_ids)
+            if self.work is not None and not self.work.done and self.lost_peers & set(self.work.neighbours):
+                self._advance()
+
     def check_ready(self) -> None:
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
         if self.action_pub.get_subscription_count() < 1:
@@ -164,6 +206,9 @@ class AgentNode(Node):
     def on_observation(self, msg: Observation) -> None:
         if msg.agent_id != self.agent_id:
             self.drops.drop("observation-for-other-agent", f"agent_id {msg.agent_id}")
+            return
+        if not verify(self.key, "observation", msg):
+            self.drops.drop("observation-bad-mac", f"episode {msg.episode_id} step {msg.step}")
             return
         try:
             obs = decode_observation(msg)
@@ -205,6 +250,7 @@ class AgentNode(Node):
             req.requested = j in scope
             req.dx, req.dy = dx, dy  # receiver - sender
             req.message = e_vec if req.requested else empty
+            sign(self.key, "request", req)
             self._publisher(self.request_pubs, Request, request_topic, j).publish(req)
         self._arm_wait(self.request_timeout)
         for early in self.early.pop(key, []):
@@ -215,6 +261,9 @@ class AgentNode(Node):
     # --- message intake --------------------------------------------------------------------------------
     def _admit(self, msg: Request | Reply, kind: str) -> StepWork | None:
         """The current step's work if `msg` belongs to it; buffers early messages; drops the rest."""
+        if not verify(self.key, kind, msg):
+            self.drops.drop(f"{kind}-bad-mac", f"claims sender {msg.sender_id}, episode {msg.episode_id}")
+            return None
         if msg.receiver_id != self.agent_id:
             self.drops.drop(f"{kind}-wrong-receiver", f"receiver {msg.receiver_id}")
             return None
@@ -305,10 +354,10 @@ class AgentNode(Node):
         if work is None or work.done:
             return
         if work.e1 is None:
-            missing = set(work.neighbours) - work.heard
+            missing = set(work.neighbours) - work.heard - self.lost_peers
             if missing and not timed_out:
                 return
-            work.timed_out |= missing
+            work.timed_out |= missing | (set(work.neighbours) - work.heard)
             requesters = sorted(work.requests)  # ascending id, as the in-process rollout orders them
             work.e1 = self.policy.answer(work.e, self._stack(work.requests, requesters),
                                          self._offsets_to(work, requesters))
@@ -320,13 +369,15 @@ class AgentNode(Node):
                 rep.sender_id, rep.receiver_id = self.agent_id, j
                 rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
                 rep.message = e1_vec
+                sign(self.key, "reply", rep)
                 self._publisher(self.reply_pubs, Reply, reply_topic, j).publish(rep)
             self._arm_wait(self.reply_timeout)
             timed_out = False
-        missing = [j for j in work.scope if j not in work.replies and j not in work.timed_out]
+        missing = [j for j in work.scope if j not in work.replies and j not in work.timed_out
+                   and j not in self.lost_peers]
         if missing and not timed_out:
             return
-        work.timed_out |= set(missing)
+        work.timed_out |= {j for j in work.scope if j not in work.replies}
         repliers = sorted(work.replies)
         action, q, hidden_next = self.policy.decide(work.e1, self._stack(work.replies, repliers),
                                                     self._offsets_to(work, repliers))
@@ -342,6 +393,7 @@ class AgentNode(Node):
         out.requested_ids = work.scope
         out.timed_out_ids = sorted(work.timed_out)
         out.compute_ms = float((time.monotonic() - work.started) * 1e3)
+        sign(self.key, "action", out)
         self.action_pub.publish(out)
         if self.marker_pub is not None:
             self.marker_pub.publish(self._markers(work))

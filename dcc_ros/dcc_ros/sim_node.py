@@ -46,6 +46,9 @@ from .common import (
     point_to_cell,
     ready_topic,
     robot_pose_topic,
+    sign,
+    swarm_key,
+    verify,
 )
 from .instance_source import load_instance
 
@@ -111,6 +114,7 @@ class SimNode(Node):
         self.trace = TraceWriter(str(p("trace_path")) or None)
         self.result_path = Path(str(p("result_path"))) if p("result_path") else None
         self.drops = DropCounter(self.get_logger())
+        self.key = swarm_key()
         self.pose_source = str(p("pose_source"))
         if self.pose_source not in ("grid", "robots"):
             raise ValueError(f"pose_source must be 'grid' or 'robots', got {self.pose_source!r}")
@@ -199,13 +203,18 @@ class SimNode(Node):
         self.step_started = time.monotonic()
         for i in range(self.n):
             ids, offsets = neighbours[i]
-            self.obs_pubs[i].publish(encode_observation(self.episode_id, w.t, i, obs[i], w.positions[i], w.goals[i],
-                                                        int(w.last_actions[i]), ids, offsets))
+            msg = encode_observation(self.episode_id, w.t, i, obs[i], w.positions[i], w.goals[i],
+                                     int(w.last_actions[i]), ids, offsets)
+            sign(self.key, "observation", msg)
+            self.obs_pubs[i].publish(msg)
         self.poses_pub.publish(self._pose_array(w.positions))
         self.deadline_timer.reset()
 
     def on_action(self, agent: int, msg: Action) -> None:
         if self.record is None or self.finished:
+            return
+        if not verify(self.key, "action", msg):
+            self.drops.drop("action-bad-mac", f"on agent {agent}'s topic")
             return
         if msg.agent_id != agent:
             self.drops.drop("action-spoofed-agent", f"agent {msg.agent_id} on agent {agent}'s topic")

@@ -17,6 +17,7 @@ import argparse
 import ctypes
 import json
 import os
+import secrets
 import signal
 import statistics
 import subprocess
@@ -26,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
+
+from dcc_ros.common import SWARM_KEY_ENV
 
 PR_SET_PDEATHSIG = 1
 
@@ -90,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robots: cells come from /agent_i/pose (geometry_msgs/PoseStamped) of real robots")
     ap.add_argument("--fake-robots", action="store_true",
                     help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
+    ap.add_argument("--no-auth", action="store_true",
+                    help="do not sign protocol messages (by default each run gets a fresh swarm key)")
     ap.add_argument("--quiet", action="store_true", help="no per-step line")
     ap.add_argument("--out", required=True, help="output directory")
     return ap
@@ -285,6 +290,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     files = write_params(out, args, n)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if args.no_auth:
+        env.pop(SWARM_KEY_ENV, None)
+    elif not env.get(SWARM_KEY_ENV):
+        env[SWARM_KEY_ENV] = secrets.token_hex(16)  # children inherit it; it is never written to disk
     launcher = Launcher(args)
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -19,3 +19,6 @@ uint16[] requested_ids
 uint16[] timed_out_ids
 # Wall time the agent spent on this step, from observation received to action sent.
 float32 compute_ms
+
+# HMAC-SHA256 (first 16 bytes) of the fields above under the swarm key; empty when authentication is off.
+uint8[] mac

@@ -25,3 +25,6 @@ int8 previous_action
 uint16[] neighbor_ids
 int8[] neighbor_dx
 int8[] neighbor_dy
+
+# HMAC-SHA256 (first 16 bytes) of the fields above under the swarm key; empty when authentication is off.
+uint8[] mac

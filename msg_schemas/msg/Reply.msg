@@ -13,3 +13,6 @@ int8 dy
 
 uint16 MESSAGE_SIZE=256
 float32[] message
+
+# HMAC-SHA256 (first 16 bytes) of the fields above under the swarm key; empty when authentication is off.
+uint8[] mac
