@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcc_core.grid import FOV_RADIUS, FOV_SIZE, NUM_ACTIONS, OBS_CHANNELS
@@ -143,9 +144,23 @@ class DCCNet(nn.Module):
     def q_values(self, hidden: Tensor) -> Tensor:
         return dueling_q(self.adv(hidden), self.state(hidden))
 
+    def encode_observations(self, obs: Tensor) -> Tensor:
+        """obs (N,6,9,9) -> (N,256): ``obs_encoder``, with its last conv computed as what it is here.
+
+        The last conv sees a 3x3 input with a 3x3 kernel and no padding, i.e. it is a Linear(1728 -> 256)
+        on the flattened input; oneDNN's conv is ~3x slower on it than the GEMM (and pathologically slow
+        for batches of 2-9, the per-agent case), so we run the same weights as a linear map.
+        """
+        x = self.obs_encoder[1](self.obs_encoder[0](obs))
+        x = self.obs_encoder[3](self.obs_encoder[2](x))
+        x = self.obs_encoder[5](self.obs_encoder[4](x))
+        last_conv = self.obs_encoder[6]
+        x = F.linear(x.flatten(1), last_conv.weight.flatten(1), last_conv.bias)
+        return self.obs_encoder[7](x)
+
     def encode(self, obs: Tensor, last_act: Tensor) -> Tensor:
         """obs (N,6,9,9), last_act (N,5) -> GRU input (N,261)."""
-        return torch.cat([self.obs_encoder(obs), last_act], dim=1)
+        return torch.cat([self.encode_observations(obs), last_act], dim=1)
 
     def initial_hidden(self, num_agents: int) -> Tensor:
         return torch.zeros((num_agents, self.hidden_size), dtype=self.state.weight.dtype,
