@@ -106,3 +106,22 @@ def test_checkpoint_resume_gives_the_same_next_update(tmp_path):
     for (name, a), b in zip(first.net.state_dict().items(), resumed.net.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
     assert resumed.curriculum.settings == first.curriculum.settings
+
+
+def test_compact_checkpoint_resumes_with_fresh_optimizer(tmp_path):
+    from dcc_core.train.export import compact_checkpoint
+
+    trainer = ImitationTrainer(_tiny_config())
+    trainer.collect(16)
+    trainer.update()
+    trainer.save(tmp_path / "full.pt")
+    size = compact_checkpoint(tmp_path / "full.pt", tmp_path / "compact.pt")
+    assert size < 10e6
+    resumed = ImitationTrainer(_tiny_config())
+    resumed.load_state_dict(torch.load(tmp_path / "compact.pt", weights_only=False))
+    assert resumed.counters.updates == 1
+    assert all(torch.equal(a, b) for a, b in zip(trainer.net.state_dict().values(),
+                                                 resumed.net.state_dict().values(), strict=True))
+    assert not resumed.optimizer.state  # moments were dropped: Adam restarts
+    resumed.collect(16)
+    assert np.isfinite(resumed.update()["loss"])
