@@ -249,8 +249,16 @@ import numpy as np, torch
 from dcc_core.instances import random_instance
 from dcc_core.policy import configure_determinism, load_policy, per_agent_step
 from dcc_core.world import MAPFWorld
-configure_determinism(int(sys.argv[2]))
+configure_determinism(1)
 policy = load_policy(sys.argv[1])
+if sys.argv[2] == "other-history":  # a robot's policy has seen other shapes before; must not matter
+    gen = torch.Generator().manual_seed(1)
+    for k in (3, 0, 7, 1):
+        offsets = torch.ones(k, 2, dtype=torch.long)
+        e, _ = policy.propose(torch.rand(6, 9, 9, generator=gen), torch.zeros(5), offsets,
+                              torch.rand(256, generator=gen), "dcc")
+        policy.answer(e, torch.rand(k, 256, generator=gen), -offsets)
+        policy.decide(e, torch.rand(k, 256, generator=gen), -offsets)
 grid, starts, goals = random_instance(np.random.default_rng(21), 14, 20, 0.3)
 world = MAPFWorld(grid, starts, goals)
 hidden = torch.zeros(20, 256)
@@ -268,13 +276,13 @@ print(digest.hexdigest(), requests)
 
 
 def test_per_agent_step_is_bit_identical_across_processes(policy_file: Path) -> None:
-    def run(threads: int) -> tuple[str, int]:
-        out = subprocess.run([sys.executable, "-c", ROLLOUT_SCRIPT, str(policy_file), str(threads)],
+    def run(history: str) -> tuple[str, int]:
+        out = subprocess.run([sys.executable, "-c", ROLLOUT_SCRIPT, str(policy_file), history],
                              capture_output=True, text=True, timeout=120, cwd=ROOT, check=True)
         digest, requests = out.stdout.split()
         return digest, int(requests)
 
-    first, second = run(1), run(1)
+    first, second = run("fresh"), run("other-history")
     assert first[1] > 0  # the rollout communicates, so messages are part of what is hashed
     assert first == second
     # (With 2 intra-op threads the bits can differ: an agent with many neighbours encodes a batch big
