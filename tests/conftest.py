@@ -7,13 +7,17 @@ from __future__ import annotations
 
 import os
 import random
+import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-VENV_PYTHON = ROOT / ".venv" / "bin" / "python"
+BIN = ROOT / ".venv" / "bin"
+VENV_PYTHON = BIN / "python"
+MAX_STEPS = 24  # swarm tests compare the first steps; an untrained policy would run all 256
 
 
 def _free_domain_id() -> int:
@@ -35,3 +39,49 @@ def ros_env(tmp_path: Path) -> dict[str, str]:
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+@pytest.fixture(scope="session")
+def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Weights under which agents move and request each other (default-scale weights would not)."""
+    import torch
+
+    from dcc_core.model import DCCNet, make_lively
+    from dcc_core.policy import export_policy
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("policy") / "lively.pt"
+    export_policy(make_lively(DCCNet(), seed=3), path, comm_mode="dcc")
+    return path
+
+
+def make_test_set(folder: Path, map_size: int, agents: int, seed: int, density: float = 0.2) -> Path:
+    """A one-case test set (published format) of a seeded random instance."""
+    from dcc_core.instances import random_instance
+    from dcc_core.testsets import save
+
+    path = folder / f"{map_size}length_{agents}agents_{density}density_seed{seed}.pth"
+    save(path, [random_instance(np.random.default_rng(seed), map_size, agents, density)])
+    return path
+
+
+def swarm_command(policy: Path, test_set: Path, out: Path, *extra: str) -> list[str]:
+    return [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
+            "--max-steps", str(MAX_STEPS), "--out", str(out), "--quiet", *extra]
+
+
+def run_swarm(policy: Path, test_set: Path, out: Path, env: dict[str, str], *extra: str,
+              timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(swarm_command(policy, test_set, out, *extra), env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def run_eval_trace(policy: Path, test_set: Path, trace: Path, comm_mode: str | None = None,
+                   max_steps: int = MAX_STEPS) -> None:
+    """The in-process per-agent rollout of the same policy and instance: the swarm's exact baseline."""
+    cmd = [str(BIN / "dcc-eval"), "--policy", str(policy), "--test-set", str(test_set), "--form", "per-agent",
+           "--max-steps", str(max_steps), "--workers", "1", "--no-progress", "--trace", str(trace)]
+    if comm_mode:
+        cmd += ["--comm-mode", comm_mode]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr

@@ -37,7 +37,8 @@ def test_setup_names_a_missing_tool(tmp_path: Path) -> None:
     done = subprocess.run([str(bindir / "bash"), "scripts/setup.sh"], cwd=ROOT, capture_output=True, text=True,
                           env={"PATH": str(bindir), "DCC_VENV": str(tmp_path / "venv"), "HOME": str(tmp_path)})
     assert done.returncode != 0
-    assert done.stderr.strip().splitlines() == ["setup: cmake not found: apt-get install cmake (needed to build dcc_msgs)"]
+    expected = "setup: cmake not found: apt-get install cmake (needed to build dcc_msgs)"
+    assert done.stderr.strip().splitlines() == [expected]
     assert not (tmp_path / "venv").exists()
 
 

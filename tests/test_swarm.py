@@ -12,63 +12,25 @@ import subprocess
 import time
 from pathlib import Path
 
-import numpy as np
 import psutil
 import pytest
-import torch
 
-from dcc_core.instances import random_instance
-from dcc_core.model import DCCNet, make_lively
-from dcc_core.policy import export_policy
-from dcc_core.testsets import save
 from dcc_core.trace import read_trace
 
+from .conftest import BIN, make_test_set, run_eval_trace, run_swarm
+
 ROOT = Path(__file__).resolve().parents[1]
-BIN = ROOT / ".venv" / "bin"
 pytestmark = pytest.mark.ros
 
 # (map size, agents, seed): 10 fixed instances up to 16 agents.
 INSTANCES = [(10, 2, 0), (10, 3, 1), (10, 4, 2), (12, 4, 3), (12, 6, 4), (14, 6, 5), (14, 8, 6), (16, 8, 7),
              (16, 12, 8), (20, 16, 9)]
-MAX_STEPS = 24
-
-
-@pytest.fixture(scope="module")
-def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Weights under which agents move and request each other (default-scale weights would not)."""
-    torch.manual_seed(0)
-    net = make_lively(DCCNet(), seed=3)
-    path = tmp_path_factory.mktemp("policy") / "lively.pt"
-    export_policy(net, path, comm_mode="dcc")
-    return path
 
 
 @pytest.fixture(scope="module")
 def instance_files(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     folder = tmp_path_factory.mktemp("instances")
-    files = []
-    for m, n, seed in INSTANCES:
-        case = random_instance(np.random.default_rng(seed), m, n, 0.2)
-        path = folder / f"{m}length_{n}agents_0.2density_seed{seed}.pth"
-        save(path, [case])
-        files.append(path)
-    return files
-
-
-def run_swarm(policy: Path, test_set: Path, out: Path, env: dict[str, str], *extra: str,
-              timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
-                           "--max-steps", str(MAX_STEPS), "--out", str(out), "--quiet", *extra],
-                          env=env, capture_output=True, text=True, timeout=timeout)
-
-
-def run_eval_trace(policy: Path, test_set: Path, trace: Path, comm_mode: str | None = None) -> None:
-    cmd = [str(BIN / "dcc-eval"), "--policy", str(policy), "--test-set", str(test_set), "--form", "per-agent",
-           "--max-steps", str(MAX_STEPS), "--workers", "1", "--trace", str(trace)]
-    if comm_mode:
-        cmd += ["--comm-mode", comm_mode]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    return [make_test_set(folder, m, n, seed) for m, n, seed in INSTANCES]
 
 
 @pytest.mark.parametrize("index", range(len(INSTANCES)))

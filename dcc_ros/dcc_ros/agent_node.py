@@ -443,6 +443,22 @@ class AgentNode(Node):
         return MarkerArray(markers=[me, edges])
 
 
+def warm_up(policy, comm_mode: str, rounds: int = 3) -> None:  # noqa: ANN001
+    """Run each policy function on dummy inputs of the usual sizes before the first real step.
+
+    TorchScript profiles and optimises a function on its first calls (hundreds of ms on a loaded CPU);
+    doing that here keeps it out of step 0's deadline. The outputs are discarded.
+    """
+    h = torch.zeros(int(policy.hidden_size))
+    for _ in range(rounds):
+        for k in range(5):
+            offsets = torch.tensor([[1 + i % 3, -(i % 4)] for i in range(k)], dtype=torch.long).reshape(-1, 2)
+            e, _ = policy.propose(torch.zeros(6, 9, 9), torch.zeros(NUM_ACTIONS), offsets, h, comm_mode)
+            msgs = torch.zeros(k, MESSAGE_SIZE)
+            e1 = policy.answer(e, msgs, offsets)
+            policy.decide(e1, msgs, offsets)
+
+
 def parse_ids(text: str) -> list[int]:
     """'3' -> [3]; '0,2,5' -> [0, 2, 5]; '4-7' -> [4, 5, 6, 7]."""
     ids: list[int] = []
@@ -481,6 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         if not policy_path:
             raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")
         policy = load_any_policy(policy_path)
+        warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
         config = AgentConfig(**{name: g(name).value for name in vars(defaults)})
         for i in ids:
             node = AgentNode(i, policy, config)

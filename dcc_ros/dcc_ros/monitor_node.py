@@ -24,7 +24,17 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
-from .common import COMM_STATS_TOPIC, EVENT_QOS, LATCHED_QOS, STATUS_TOPIC, inbox_qos, reply_topic, request_topic
+from .common import (
+    COMM_STATS_TOPIC,
+    EVENT_QOS,
+    LATCHED_QOS,
+    STATUS_TOPIC,
+    inbox_qos,
+    reply_topic,
+    request_topic,
+    swarm_key,
+    verify,
+)
 
 
 @dataclass
@@ -90,6 +100,10 @@ class MonitorNode(Node):
         self.totals: Counter[str] = Counter()
         self.episodes: dict[int, Counter[str]] = defaultdict(Counter)
         self.malformed = 0
+        self.rejected: Counter[str] = Counter()  # forged (bad MAC) or duplicated deliveries, not counted
+        self.key = swarm_key()
+        self.seen: set[tuple] = set()
+        self.flushed: dict[int, int] = {}  # episode -> last step written out
         self.finished_episodes: set[int] = set()
         self.steps_file = None
         if self.out_dir is not None:
@@ -122,9 +136,24 @@ class MonitorNode(Node):
             self.malformed += 1
             return None
 
+    def _genuine(self, kind: str, msg) -> bool:  # noqa: ANN001
+        """Signed by a swarm member and not a repeated delivery."""
+        if not verify(self.key, kind, msg):
+            self.rejected[f"{kind}-bad-mac"] += 1
+            return False
+        if msg.step <= self.flushed.get(msg.episode_id, -1):
+            self.rejected[f"{kind}-after-its-step-closed"] += 1
+            return False
+        ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id)
+        if ident in self.seen:
+            self.rejected[f"{kind}-duplicate"] += 1
+            return False
+        self.seen.add(ident)
+        return True
+
     def on_request(self, topic: str, data: bytes) -> None:
         msg = self._decode(topic, data, Request)
-        if msg is None:
+        if msg is None or not self._genuine("request", msg):
             return
         c = self._counts(msg.episode_id, msg.step)
         c.messages += 1
@@ -141,7 +170,7 @@ class MonitorNode(Node):
 
     def on_reply(self, topic: str, data: bytes) -> None:
         msg = self._decode(topic, data, Reply)
-        if msg is None:
+        if msg is None or not self._genuine("reply", msg):
             return
         c = self._counts(msg.episode_id, msg.step)
         c.messages += 1
@@ -181,6 +210,8 @@ class MonitorNode(Node):
             ep["steps_seen"] += 1
             if self.steps_file is not None:
                 self.steps_file.write(json.dumps(asdict(c)) + "\n")
+            self.seen = {k for k in self.seen if (k[1], k[2]) != key}
+            self.flushed[c.episode] = max(self.flushed.get(c.episode, -1), c.step)
             out = CommStats(episode_id=c.episode, step=c.step, requests=c.requests, declines=c.declines,
                             replies=c.replies, messages=c.messages, bytes=c.bytes)
             out.requester_ids = [p[0] for p in c.pairs]
@@ -200,7 +231,7 @@ class MonitorNode(Node):
             writer.writerow(["requester", "receiver", "requests", "declines", "replies", "bytes"])
             for (i, j), c in sorted(self.pair_counts.items()):
                 writer.writerow([i, j, c["requests"], c["declines"], c["replies"], c["bytes"]])
-        summary = {"totals": dict(self.totals), "malformed": self.malformed,
+        summary = {"totals": dict(self.totals), "malformed": self.malformed, "rejected": dict(self.rejected),
                    "episodes": {str(k): dict(v) for k, v in self.episodes.items()}}
         (self.out_dir / "monitor_summary.json").write_text(json.dumps(summary, indent=2))
 

@@ -66,6 +66,7 @@ class EpisodeRecord:
     missing_actions: int = 0
     agent_timeouts: int = 0
     lost_agents: list[dict] = field(default_factory=list)
+    rejoined_agents: list[dict] = field(default_factory=list)
     step_time_ms: list[float] = field(default_factory=list)
     start_wait_s: float = 0.0
     dropped: dict[str, int] = field(default_factory=dict)
@@ -208,6 +209,10 @@ class SimNode(Node):
             sign(self.key, "observation", msg)
             self.obs_pubs[i].publish(msg)
         self.poses_pub.publish(self._pose_array(w.positions))
+        # Step 0 gets a longer deadline: the first messages on fresh endpoints travel slower.
+        first = w.t == 0
+        self.deadline_timer.cancel()
+        self.deadline_timer.timer_period_ns = int(self.step_deadline * (3.0 if first else 1.0) * 1e9)
         self.deadline_timer.reset()
 
     def on_action(self, agent: int, msg: Action) -> None:
@@ -230,6 +235,7 @@ class SimNode(Node):
             return
         if agent in self.lost:
             self.lost.discard(agent)
+            self.record.rejoined_agents.append({"agent": agent, "step": self.world.t})
             self.get_logger().info(f"agent {agent} is back at step {self.world.t}")
         self.actions[agent] = msg
         if all(i in self.actions or i in self.lost for i in range(self.n)):

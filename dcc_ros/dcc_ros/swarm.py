@@ -85,6 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--step-deadline", type=float, default=10.0, help="simulator's per-step deadline (s)")
     ap.add_argument("--wait-timeout", type=float, default=2.0, help="agents' bounded wait per round (s)")
     ap.add_argument("--start-timeout", type=float, default=180.0, help="give up if peers are not matched (s)")
+    ap.add_argument("--lost-after", type=int, default=2, help="missed steps before an agent is declared lost")
+    ap.add_argument("--inject-drop-rate", type=float, default=0.0,
+                    help="fault injection: each agent drops this fraction of incoming requests and replies")
+    ap.add_argument("--inject-delay", type=float, default=0.0,
+                    help="fault injection: each agent delays incoming requests and replies by this many seconds")
     ap.add_argument("--best-effort", action="store_true", help="best-effort QoS on the protocol topics")
     ap.add_argument("--bag", action="store_true", help="record the protocol topics to OUT/bag (rosbag2)")
     ap.add_argument("--markers", action="store_true", help="agents publish visualization_msgs/MarkerArray")
@@ -114,7 +119,8 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
     sim = {"test_set": str(Path(args.test_set).resolve()) if args.test_set else "", "case": args.case,
            "map_size": args.map_size, "num_agents": n, "seed": args.seed, "density": args.density,
            "max_steps": args.max_steps, "episodes": args.episodes, "step_deadline_s": args.step_deadline,
-           "start_timeout_s": args.start_timeout, "trace_path": str(out / "trace.jsonl"),
+           "start_timeout_s": args.start_timeout, "lost_after_steps": args.lost_after,
+           "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
            "wait_for_peers": True, "pose_source": args.pose_source}
     monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
@@ -122,6 +128,7 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
     agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
               "best_effort": args.best_effort, "publish_markers": args.markers,
+              "inject_drop_rate": args.inject_drop_rate, "inject_delay_s": args.inject_delay, "inject_seed": args.seed,
               "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots"}
     robots = {"num_agents": n, "seed": args.seed}
     files = {}
@@ -151,7 +158,7 @@ def summarize(out: Path, started: float) -> dict:
             "messages": counted.get("messages", 0), "bytes": counted.get("bytes", 0),
             "timeouts": ep["missing_actions"] + ep["agent_timeouts"],
             "missing_actions": ep["missing_actions"], "agent_wait_timeouts": ep["agent_timeouts"],
-            "lost_agents": ep["lost_agents"], "dropped": ep["dropped"],
+            "lost_agents": ep["lost_agents"], "rejoined_agents": ep["rejoined_agents"], "dropped": ep["dropped"],
             "step_time_ms": {"median": statistics.median(times),
                              "p95": statistics.quantiles(times, n=20)[-1] if len(times) > 1 else times[0]},
             "start_wait_s": ep["start_wait_s"],

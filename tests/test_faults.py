@@ -1,0 +1,170 @@
+"""The swarm under faults and hostile input: real processes over real DDS.
+
+Set DCC_FAULT_REPORT=FILE to append each scenario's figures (one JSON line) for the README table
+(`scripts/fault_report.sh`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from dcc_core.trace import read_trace
+
+from .conftest import BIN, make_test_set, run_eval_trace, run_swarm, swarm_command
+
+PROCS = Path(__file__).parent / "ros_procs"
+pytestmark = pytest.mark.ros
+FAST = ("--step-deadline", "1.5", "--wait-timeout", "0.4", "--lost-after", "1")
+
+
+def report(scenario: str, **figures: object) -> None:
+    path = os.environ.get("DCC_FAULT_REPORT")
+    if path:
+        with open(path, "a") as fh:
+            fh.write(json.dumps({"scenario": scenario, **figures}) + "\n")
+
+
+@pytest.fixture(scope="module")
+def eight_agents(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_test_set(tmp_path_factory.mktemp("faults"), 14, 8, 6)
+
+
+def wait_for_steps(trace: Path, steps: int, timeout: float = 180) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if trace.exists() and sum(1 for _ in trace.open()) >= steps:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{trace} never reached {steps} steps")
+
+
+def agent_process(launcher: subprocess.Popen, agent: int) -> psutil.Process:
+    for child in psutil.Process(launcher.pid).children(recursive=True):
+        if f"agent_ids:={agent}" in child.cmdline():
+            return child
+    raise AssertionError(f"no process hosts agent {agent}")
+
+
+def kill_agent_mid_episode(policy: Path, test_set: Path, out: Path, env: dict[str, str], *extra: str,
+                           steps: int = 40) -> dict:
+    proc = subprocess.Popen(swarm_command(policy, test_set, out, "--max-steps", str(steps), *FAST, *extra), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait_for_steps(out / "trace.jsonl", 6)
+    agent_process(proc, 3).send_signal(signal.SIGKILL)
+    output, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, output
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_sigkilled_agent_is_lost_and_the_episode_completes(lively_policy: Path, eight_agents: Path,
+                                                           ros_env: dict[str, str], tmp_path: Path) -> None:
+    summary = kill_agent_mid_episode(lively_policy, eight_agents, tmp_path / "o", ros_env)
+    assert summary["steps"] == 40 or summary["success"]
+    assert not summary["rejoined_agents"]
+    assert [lost["agent"] for lost in summary["lost_agents"]] == [3]
+    lost_step = summary["lost_agents"][0]["step"]
+    assert lost_step >= 6
+    trace = read_trace(tmp_path / "o" / "trace.jsonl")
+    assert len(trace) == summary["steps"], "every finished step is on disk"
+    # From the loss on, agent 3 stays put (an obstacle to the others).
+    assert len({tuple(rec["positions"][3]) for rec in trace[lost_step + 1:]}) == 1
+    assert all(rec["actions"][3] == 4 for rec in trace[lost_step:])
+    report("agent SIGKILLed mid-episode", steps=summary["steps"], lost=summary["lost_agents"],
+           timeouts=summary["timeouts"], step_ms_median=summary["step_time_ms"]["median"],
+           step_ms_p95=summary["step_time_ms"]["p95"])
+
+
+def test_killed_agent_is_respawned_and_rejoins(lively_policy: Path, eight_agents: Path, ros_env: dict[str, str],
+                                               tmp_path: Path) -> None:
+    # Long enough that the respawned process (interpreter, torch, policy: a few seconds) is back in time.
+    summary = kill_agent_mid_episode(lively_policy, eight_agents, tmp_path / "o", ros_env, "--respawn", steps=200)
+    lost = [entry for entry in summary["lost_agents"] if entry["agent"] == 3]
+    back = [entry for entry in summary["rejoined_agents"] if entry["agent"] == 3]
+    assert lost and back and back[0]["step"] > lost[0]["step"]
+    trace = read_trace(tmp_path / "o" / "trace.jsonl")
+    assert any(rec["actions"][3] != 4 for rec in trace[back[0]["step"]:]), "the respawned agent acts again"
+    report("agent SIGKILLed and respawned", steps=summary["steps"], lost=lost, rejoined=back,
+           timeouts=summary["timeouts"], step_ms_median=summary["step_time_ms"]["median"])
+
+
+def test_restarted_simulator_starts_a_new_episode(lively_policy: Path, eight_agents: Path,
+                                                  ros_env: dict[str, str], tmp_path: Path) -> None:
+    """Agents outlive a simulator restart: new episode id, fresh hidden state, nothing from the old one."""
+    py = str(BIN / "python")
+    agents = subprocess.Popen([py, "-m", "dcc_ros.agent_node", "--ros-args", "-p", "agent_ids:=0-7",
+                               "-p", "num_agents:=8", "-p", f"policy:={lively_policy}"], env=ros_env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        results = []
+        for run in (1, 2):
+            trace, result = tmp_path / f"trace{run}.jsonl", tmp_path / f"result{run}.jsonl"
+            sim = subprocess.run([py, "-m", "dcc_ros.sim_node", "--ros-args", "-p", f"test_set:={eight_agents}",
+                                  "-p", "max_steps:=12", "-p", f"trace_path:={trace}", "-p", f"result_path:={result}"],
+                                 env=ros_env, capture_output=True, text=True, timeout=180)
+            assert sim.returncode == 0, sim.stderr
+            results.append(json.loads(result.read_text()))
+        assert results[0]["episode_id"] != results[1]["episode_id"]
+        assert read_trace(tmp_path / "trace1.jsonl") == read_trace(tmp_path / "trace2.jsonl")
+        assert results[1]["missing_actions"] == 0 and results[1]["agent_timeouts"] == 0
+    finally:
+        agents.send_signal(signal.SIGINT)
+        agents.communicate(timeout=30)
+    report("simulator restarted", episodes=2, identical_traces=True)
+
+
+def test_ten_percent_message_loss_never_deadlocks(lively_policy: Path, eight_agents: Path,
+                                                  ros_env: dict[str, str], tmp_path: Path) -> None:
+    wait = 0.4
+    done = run_swarm(lively_policy, eight_agents, tmp_path / "o", ros_env, "--max-steps", "30",
+                     "--inject-drop-rate", "0.1", "--wait-timeout", str(wait))
+    assert done.returncode == 0, done.stdout + done.stderr
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["steps"] == 30 or summary["success"]
+    assert summary["agent_wait_timeouts"] > 0, "lost messages must show up as counted timeouts"
+    assert summary["missing_actions"] == 0, "bounded waits keep every agent inside the step deadline"
+    # Two bounded waits per step at most, plus compute and transport slack.
+    assert summary["step_time_ms"]["p95"] < (2 * wait + 1.0) * 1e3
+    report("10% loss on requests and replies", steps=summary["steps"], timeouts=summary["agent_wait_timeouts"],
+           step_ms_median=summary["step_time_ms"]["median"], step_ms_p95=summary["step_time_ms"]["p95"])
+
+
+def test_fuzzing_node_changes_nothing(lively_policy: Path, eight_agents: Path, ros_env: dict[str, str],
+                                      tmp_path: Path) -> None:
+    steps = 40
+    out = tmp_path / "o"
+    swarm = subprocess.Popen(swarm_command(lively_policy, eight_agents, out, "--max-steps", str(steps)), env=ros_env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    fuzzer = subprocess.Popen([str(BIN / "python"), str(PROCS / "fuzzer.py"), "8", "3000"], env=ros_env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    output, _ = swarm.communicate(timeout=400)
+    fuzz_out, fuzz_err = fuzzer.communicate(timeout=120)
+    assert swarm.returncode == 0, output
+    assert fuzzer.returncode == 0, fuzz_err
+    sent = json.loads(fuzz_out.strip().splitlines()[-1])
+    assert sent["sent"] >= 1000, sent
+    run_eval_trace(lively_policy, eight_agents, tmp_path / "clean.jsonl", max_steps=steps)
+    assert read_trace(out / "trace.jsonl") == read_trace(tmp_path / "clean.jsonl")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["requests"] == sum(len(r["requests"]) for r in read_trace(out / "trace.jsonl"))
+    dropped = 0
+    for log in (out / "logs").glob("dcc_agent_*.log"):
+        for line in log.read_text().splitlines():
+            if ": dropped {" in line:
+                dropped += sum(json.loads(line.split("dropped ", 1)[1].replace("'", '"')).values())
+    dropped += sum(summary["dropped"].values())
+    assert dropped > 0
+    report("fuzzing node", tried=sent["sent"], by_kind=sent["by_kind"], rejected_by_agents_and_sim=dropped,
+           trace_identical=True, step_ms_median=summary["step_time_ms"]["median"])
+
+
+if __name__ == "__main__":
+    sys.exit(pytest.main([__file__, "-q"]))
