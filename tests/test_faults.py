@@ -85,12 +85,28 @@ def test_sigkilled_agent_is_lost_and_the_episode_completes(lively_policy: Path, 
 
 def test_killed_agent_is_respawned_and_rejoins(lively_policy: Path, eight_agents: Path, ros_env: dict[str, str],
                                                tmp_path: Path) -> None:
-    # Long enough that the respawned process (interpreter, torch, policy: a few seconds) is back in time.
-    summary = kill_agent_mid_episode(lively_policy, eight_agents, tmp_path / "o", ros_env, "--respawn", steps=200)
+    out = tmp_path / "o"
+    proc = subprocess.Popen(swarm_command(lively_policy, eight_agents, out, "--max-steps", "100000", *FAST,
+                                          "--respawn"), env=ros_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    wait_for_steps(out / "trace.jsonl", 6)
+    agent_process(proc, 3).send_signal(signal.SIGKILL)
+    # The launcher restarts it; the simulator says when it acts again.
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and "agent 3 is back" not in (out / "logs" / "sim.log").read_text():
+        time.sleep(0.2)
+    wait_for_steps(out / "trace.jsonl", sum(1 for _ in (out / "trace.jsonl").open()) + 5)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, output
+    assert "respawning dcc_agent_3" in output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["finished"] is False, "the interrupted episode still has its record"
     lost = [entry for entry in summary["lost_agents"] if entry["agent"] == 3]
     back = [entry for entry in summary["rejoined_agents"] if entry["agent"] == 3]
     assert lost and back and back[0]["step"] > lost[0]["step"]
-    trace = read_trace(tmp_path / "o" / "trace.jsonl")
+    trace = read_trace(out / "trace.jsonl")
+    assert len(trace) == summary["steps"]
     assert any(rec["actions"][3] != 4 for rec in trace[back[0]["step"]:]), "the respawned agent acts again"
     report("agent SIGKILLed and respawned", steps=summary["steps"], lost=lost, rejoined=back,
            timeouts=summary["timeouts"], step_ms_median=summary["step_time_ms"]["median"])

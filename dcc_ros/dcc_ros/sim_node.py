@@ -70,6 +70,7 @@ class EpisodeRecord:
     step_time_ms: list[float] = field(default_factory=list)
     start_wait_s: float = 0.0
     dropped: dict[str, int] = field(default_factory=dict)
+    finished: bool = False  # false: the simulator was stopped mid-episode (the record ends at `steps`)
 
 
 class SimNode(Node):
@@ -326,15 +327,22 @@ class SimNode(Node):
         self.driving_since = None
         self.publish_step()
 
+    def write_record(self) -> None:
+        rec = self.record
+        if rec is None or self.result_path is None:
+            return
+        rec.dropped = dict(self.drops.counts)
+        with self.result_path.open("a") as fh:
+            fh.write(json.dumps(asdict(rec)) + "\n")
+        self.record = None
+
     def end_episode(self) -> None:
         rec = self.record
         assert rec is not None
-        rec.dropped = dict(self.drops.counts)
+        rec.finished = True
         self.get_logger().info(f"episode {rec.episode_id}: {'success' if rec.success else 'failure'} after "
                                f"{rec.steps} steps, {rec.requests} requests")
-        if self.result_path is not None:
-            with self.result_path.open("a") as fh:
-                fh.write(json.dumps(asdict(rec)) + "\n")
+        self.write_record()
         self.episodes_left -= 1
         if self.episodes_left > 0:
             self.start_episode()
@@ -404,6 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        node.write_record()  # an interrupted episode still leaves its record
         node.trace.close()
         node.destroy_node()
         rclpy.try_shutdown()

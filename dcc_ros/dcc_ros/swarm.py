@@ -152,7 +152,8 @@ def summarize(out: Path, started: float) -> dict:
         counted = per_episode.get(str(ep["episode_id"]), {})
         times = ep["step_time_ms"] or [0.0]
         rows.append({
-            "episode_id": ep["episode_id"], "case": ep["case"], "success": ep["success"], "steps": ep["steps"],
+            "episode_id": ep["episode_id"], "case": ep["case"], "finished": ep["finished"],
+            "success": ep["success"], "steps": ep["steps"],
             "requests": counted.get("requests", 0), "trace_requests": ep["requests"],
             "replies": counted.get("replies", 0), "declines": counted.get("declines", 0),
             "messages": counted.get("messages", 0), "bytes": counted.get("bytes", 0),
