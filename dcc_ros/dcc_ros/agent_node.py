@@ -36,6 +36,7 @@ from dcc_core.policy import configure_determinism, load_any_policy
 from .common import (
     COMMANDED_TOPIC,
     LATCHED_QOS,
+    LATCHED_READER_QOS,
     MESSAGE_SIZE,
     STATUS_TOPIC,
     WRITER_QOS,
@@ -138,7 +139,7 @@ class AgentNode(Node):
         self.action_pub = self.create_publisher(Action, action_topic(agent_id), WRITER_QOS)
         self.marker_pub = (self.create_publisher(MarkerArray, markers_topic(agent_id), LATCHED_QOS)
                            if self.publish_markers else None)
-        self.create_subscription(Observation, observation_topic(agent_id), self.on_observation, LATCHED_QOS)
+        self.create_subscription(Observation, observation_topic(agent_id), self.on_observation, LATCHED_READER_QOS)
         if config.publish_goal_pose:
             self.goal_pub = self.create_publisher(PoseStamped, goal_pose_topic(agent_id), LATCHED_QOS)
             self.create_subscription(PoseArray, COMMANDED_TOPIC, self.on_commanded, LATCHED_QOS)

@@ -33,11 +33,11 @@ from .common import (
     COMMANDED_TOPIC,
     EVENT_QOS,
     GOALS_TOPIC,
+    INBOX_QOS,
     LATCHED_QOS,
     MAP_TOPIC,
     POSES_TOPIC,
     STATUS_TOPIC,
-    WRITER_QOS,
     DropCounter,
     action_topic,
     cell_center,
@@ -138,7 +138,7 @@ class SimNode(Node):
         for i in range(self.n):
             self.create_subscription(Bool, ready_topic(i), lambda m, i=i: m.data and self.ready.add(i), LATCHED_QOS)
         self.action_subs = [self.create_subscription(Action, action_topic(i), lambda m, i=i: self.on_action(i, m),
-                                                     WRITER_QOS) for i in range(self.n)]
+                                                     INBOX_QOS) for i in range(self.n)]
 
         self.episode_id = 0
         self.record: EpisodeRecord | None = None
