@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ import torch
 
 from dcc_core.expert import PIBTLabeler
 from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
-from dcc_core.instances import Curriculum, Setting, random_instance
+from dcc_core.instances import Curriculum, CurriculumConfig, Setting, random_instance
 from dcc_core.model import DCCNet
 from dcc_core.train.replay import Chunk, EpisodeRecorder, SequenceBatch, last_action_onehot
 from dcc_core.world import MAPFWorld
@@ -255,10 +256,11 @@ def compact_model_state(net: torch.nn.Module) -> dict[str, torch.Tensor]:
 class RunLogger:
     """TensorBoard scalars plus a one-line progress report every ``interval_s`` seconds."""
 
-    def __init__(self, run_dir: Path, interval_s: float, enabled_tensorboard: bool = True) -> None:
+    def __init__(self, run_dir: Path, interval_s: float, enabled_tensorboard: bool = True,
+                 start_updates: int = 0) -> None:
         self.interval_s = interval_s
         self.last = time.monotonic()
-        self.last_updates = 0
+        self.last_updates = start_updates  # a resumed run's rate counts from where it resumed
         self.writer = None
         if enabled_tensorboard:
             try:
@@ -287,6 +289,15 @@ class RunLogger:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+def retune_curriculum(curriculum: Curriculum, config: CurriculumConfig) -> Curriculum:
+    """The saved curriculum's unlocked settings and recent results under a (possibly changed) config.
+
+    Lets a resumed run change the window or pass rate (given as flags) without losing what was unlocked.
+    """
+    history = {s: deque(results, maxlen=config.window) for s, results in curriculum.history.items()}
+    return Curriculum(config=config, settings=list(curriculum.settings), history=history)
 
 
 def frontier(curriculum: Curriculum) -> str:

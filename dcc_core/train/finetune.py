@@ -24,6 +24,7 @@ from dcc_core.train.common import (
     RunLogger,
     frontier,
     load_checkpoint,
+    retune_curriculum,
     rng_state,
     save_atomic,
     set_rng_state,
@@ -108,9 +109,9 @@ class FinetuneTrainer:
             if "replay" in state:
                 self.replay.load_state_dict(state["replay"])
         if "curriculum" in state:
-            self.curriculum = Curriculum.from_state_dict(state["curriculum"])
             # The fine-tuning curriculum keeps what imitation unlocked but judges it by its own window.
-            self.curriculum.config = self.config.curriculum
+            self.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]),
+                                                self.config.curriculum)
             self.collector.curriculum = self.curriculum
         self.collector.slots.clear()
 
@@ -123,7 +124,7 @@ def run(config: FinetuneConfig, run_dir: Path, resume: Path | None = None,
         trainer.load_state_dict(load_checkpoint(resume))
     elif config.init_from:
         trainer.load_state_dict(load_checkpoint(config.init_from), weights_only=True)
-    logger = RunLogger(run_dir, config.log_interval_s)
+    logger = RunLogger(run_dir, config.log_interval_s, start_updates=trainer.learner.updates)
     started, wall0, last_ckpt = time.monotonic(), trainer.wall_s, time.monotonic()
     c = config
     losses: list[float] = []

@@ -29,6 +29,7 @@ from dcc_core.train.common import (
     RunLogger,
     frontier,
     load_checkpoint,
+    retune_curriculum,
     rng_state,
     save_atomic,
     set_rng_state,
@@ -128,7 +129,8 @@ class ImitationTrainer:
             for group in self.optimizer.param_groups:
                 group["lr"] = self.config.lr
         if "curriculum" in state:
-            self.curriculum = Curriculum.from_state_dict(state["curriculum"])
+            self.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]),
+                                                self.config.curriculum)
             self.collector.curriculum = self.curriculum
         self.counters = Counters(**state.get("counters", {}))
         if "rng" in state:
@@ -150,7 +152,7 @@ def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None,
         trainer.load_state_dict(load_checkpoint(resume))
     elif init_from is not None:
         trainer.net.load_state_dict(load_checkpoint(init_from)["model"])
-    logger = RunLogger(run_dir, config.log_interval_s)
+    logger = RunLogger(run_dir, config.log_interval_s, start_updates=trainer.counters.updates)
     started = time.monotonic()
     wall0 = trainer.counters.wall_s
     last_ckpt = time.monotonic()
