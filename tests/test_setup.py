@@ -52,7 +52,7 @@ def test_fresh_clone_sets_itself_up(tmp_path: Path) -> None:
     probe = subprocess.run(
         [str(py), "-c", "import rclpy, dcc_msgs.msg, dcc_core, dcc_ros, torch; "
          "print(dcc_msgs.msg.__file__); print(dcc_core.__file__)"],
-        capture_output=True, text=True, check=True)
+        capture_output=True, text=True, check=True, cwd=tmp_path)  # not the clone, so no cwd import
     msgs_file, core_file = probe.stdout.split()
     assert msgs_file.startswith(str(clone / ".venv")), "dcc_msgs must come from the clone's own venv"
     assert core_file.startswith(str(clone)), "dcc_core must be the clone's own (editable) copy"
