@@ -73,24 +73,29 @@ def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_proce
             "bytes_per_step": round(summary["bytes"] / steps, 1), "timeouts": summary["timeouts"]}
 
 
-def in_process_ms_per_step(policy: Path, test_set: Path, mode: str, max_steps: int, trace: Path) -> float:
-    """Wall time per step of the in-process per-agent rollout (one thread), same policy and instance."""
-    cmd = [str(BIN / "dcc-eval"), "--policy", str(policy), "--test-set", str(test_set), "--cases", "1",
-           "--comm-mode", mode, "--form", "per-agent", "--max-steps", str(max_steps), "--workers", "1",
-           "--no-progress", "--trace", str(trace)]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    t0 = time.monotonic()
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    elapsed = time.monotonic() - t0
-    if done.returncode != 0:
-        raise RuntimeError(done.stderr)
-    steps = sum(1 for _ in trace.open())
-    # Subtract interpreter + policy start-up, measured by the same command on a 1-step run.
-    cmd_1 = [c if c != str(max_steps) else "1" for c in cmd]
-    t1 = time.monotonic()
-    subprocess.run(cmd_1, env=env, capture_output=True, text=True)
-    startup = time.monotonic() - t1
-    return max(elapsed - startup, 0.0) * 1e3 / max(steps - 1, 1)
+def in_process_ms_per_step(policy_path: Path, test_set: Path, mode: str, max_steps: int) -> float:
+    """Median wall time per step of the in-process per-agent rollout (one thread), same policy and instance:
+    every agent's propose / answer / decide with messages routed in memory, plus the world step."""
+    import torch
+
+    from dcc_core import testsets
+    from dcc_core.policy import configure_determinism, load_policy, per_agent_step
+    from dcc_core.world import MAPFWorld
+
+    configure_determinism(1)
+    policy = load_policy(policy_path)
+    world = MAPFWorld(*testsets.load(test_set)[0], max_steps=max_steps)
+    hidden = torch.zeros(world.num_agents, int(policy.hidden_size))
+    times = []
+    with torch.no_grad():
+        while not world.done and world.t < world.max_steps:
+            t0 = time.perf_counter()
+            obs, last = world.observe()
+            actions, _, _, hidden = per_agent_step(policy, torch.from_numpy(obs).float(), torch.from_numpy(last),
+                                                   torch.from_numpy(world.positions), hidden, mode)
+            world.step(actions.numpy())
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
 
 
 def main() -> int:
@@ -100,6 +105,7 @@ def main() -> int:
     ap.add_argument("--modes", nargs="+", default=["dcc", "rr-n2"])
     ap.add_argument("--max-steps", type=int, default=64)
     ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--runs", type=int, default=1, help="swarm runs per setting (the median is reported)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
     args = ap.parse_args()
     if not args.policy.is_file():
@@ -111,10 +117,13 @@ def main() -> int:
     for n in args.agents:
         test_set = ROOT / "data" / "testsets" / f"40length_{n}agents_0.3density.pth.gz"
         for mode in args.modes:
-            with tempfile.TemporaryDirectory() as tmp:
-                swarm = run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
-                                  Path(tmp) / "swarm", env)
-                baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps, Path(tmp) / "t.jsonl")
+            runs = []
+            for _ in range(args.runs):
+                with tempfile.TemporaryDirectory() as tmp:
+                    runs.append(run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
+                                          Path(tmp) / "swarm", env))
+            swarm = sorted(runs, key=lambda r: r["step_ms_median"])[len(runs) // 2]
+            baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps)
             row = {"agents": n, "mode": mode, **swarm, "in_process_ms_per_step": round(baseline, 2),
                    "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
             rows.append(row)
@@ -123,7 +132,8 @@ def main() -> int:
               "| requests/step | messages/step | bytes/step | timeouts |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for r in rows:
-        lines.append(f"| {r['agents']} | {r['mode']} | {r['steps']} | {r['step_ms_median']:.1f} | {r['step_ms_p95']:.1f} "
+        lines.append(f"| {r['agents']} | {r['mode']} | {r['steps']} | {r['step_ms_median']:.1f} "
+                     f"| {r['step_ms_p95']:.1f} "
                      f"| {r['in_process_ms_per_step']:.1f} | {r['ratio']} | {r['matched_after_s']:.1f} "
                      f"| {r['pss_mib_per_agent_process']} | {r['requests_per_step']} | {r['messages_per_step']} "
                      f"| {r['bytes_per_step']} | {r['timeouts']} |")

@@ -193,10 +193,11 @@ class MonitorNode(Node):
                 self.flush(lambda key: key[0] == msg.episode_id)
                 timer.cancel()
 
-            timer = self.create_timer(0.3, close_episode)
+            timer = self.create_timer(1.0, close_episode)
         else:
-            # Status of step s follows every message of step s-1; keep one step of slack for ordering.
-            self.flush(lambda key: key[0] == msg.episode_id and key[1] < int(msg.step) - 1)
+            # Status of step s follows every message of step s-1; keep slack for ordering across topics and
+            # for writers created mid-episode, whose history arrives when discovery matches them.
+            self.flush(lambda key: key[0] == msg.episode_id and key[1] < int(msg.step) - 3)
 
     def flush(self, selected=lambda key: True) -> None:  # noqa: ANN001
         for key in sorted(k for k in self.steps if selected(k)):

@@ -298,6 +298,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     files = write_params(out, args, n)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if n > 32 and "FASTRTPS_DEFAULT_PROFILES_FILE" not in env:
+        # Many participants on one host: UDP only (the SHM transport's port locks collide, see the profile).
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(__file__).resolve().parents[1] / "config"
+                                                   / "fastdds_udp_only.xml")
     if args.no_auth:
         env.pop(SWARM_KEY_ENV, None)
     elif not env.get(SWARM_KEY_ENV):
@@ -315,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         launcher.watch(env)
     finally:
-        time.sleep(0.5)  # the monitor's last step closes 0.3 s after the final status
+        time.sleep(1.2)  # the monitor's last steps close 1 s after the final status
         launcher.stop_all()
     summary = summarize(out, launcher.started)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -1,0 +1,21 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!-- Fast DDS profile for large swarms on one host: UDPv4 only (no shared-memory transport).
+     With many participants the SHM transport's port lock files collide ("Failed init_port ...
+     open_and_lock_file failed") and some participants never match; UDP on loopback does not.
+     dcc-swarm sets FASTRTPS_DEFAULT_PROFILES_FILE to this file above 32 agents processes. -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>dcc_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="dcc_udp_participant" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>dcc_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
