@@ -9,11 +9,16 @@ import array
 import hmac
 import os
 import struct
+import sys
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import rclpy
 from dcc_msgs.msg import Observation
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dcc_core.grid import FOV_RADIUS, OBS_SHAPE
@@ -255,3 +260,27 @@ def verify(key: bytes | None, kind: str, msg) -> bool:  # noqa: ANN001
     except (struct.error, ValueError, TypeError):
         return False
     return hmac.compare_digest(bytes(msg.mac), expected)
+
+
+# --- node entry points ------------------------------------------------------------------------------
+def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = None,
+             spin: Callable[[Node], None] = rclpy.spin, close: Callable[[Node], None] | None = None) -> int:
+    """The shared `main` of the dcc_ros nodes: a node that refuses its parameters exits 2 with one line
+    on stderr; Ctrl-C / SIGTERM end the spin; `close` always runs (files flushed, records written)."""
+    rclpy.init(args=argv)
+    try:
+        node = make_node()
+    except (ValueError, OSError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if close is not None:
+            close(node)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -10,12 +10,10 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseArray, PoseStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from .common import EVENT_QOS, LATCHED_QOS, POSES_TOPIC, goal_pose_topic, robot_pose_topic
+from .common import EVENT_QOS, LATCHED_QOS, POSES_TOPIC, goal_pose_topic, robot_pose_topic, run_node
 
 
 class FakeRobots(Node):
@@ -69,16 +67,7 @@ class FakeRobots(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv)
-    node = FakeRobots()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("dcc_fake_robots", FakeRobots, argv)
 
 
 if __name__ == "__main__":

@@ -18,9 +18,7 @@ from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import rclpy
 from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
@@ -32,6 +30,7 @@ from .common import (
     inbox_qos,
     reply_topic,
     request_topic,
+    run_node,
     swarm_key,
     verify,
 )
@@ -238,22 +237,7 @@ class MonitorNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv)
-    try:
-        node = MonitorNode()
-    except (ValueError, OSError) as err:
-        print(f"dcc_monitor: {err}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("dcc_monitor", MonitorNode, argv, close=MonitorNode.close)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ import rclpy
 from dcc_msgs.msg import Action, EpisodeStatus, Observation
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Bool
 
@@ -46,6 +45,7 @@ from .common import (
     point_to_cell,
     ready_topic,
     robot_pose_topic,
+    run_node,
     sign,
     swarm_key,
     verify,
@@ -394,29 +394,22 @@ class SimNode(Node):
         return msg
 
 
+def spin_until_finished(node: SimNode) -> None:
+    while rclpy.ok() and not node.finished:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    # Let the last status reach late subscribers (it is latched, but the process must live to serve it).
+    end = time.monotonic() + 0.5
+    while rclpy.ok() and time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.05)
+
+
+def close(node: SimNode) -> None:
+    node.write_record()  # an interrupted episode still leaves its record
+    node.trace.close()
+
+
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv)
-    try:
-        node = SimNode()
-    except (ValueError, FileNotFoundError) as err:
-        print(f"dcc_sim: {err}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        while rclpy.ok() and not node.finished:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        # Let the last status reach late subscribers (it is latched, but the process must live to serve it).
-        end = time.monotonic() + 0.5
-        while rclpy.ok() and time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.write_record()  # an interrupted episode still leaves its record
-        node.trace.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node("dcc_sim", SimNode, argv, spin=spin_until_finished, close=close)
 
 
 if __name__ == "__main__":
