@@ -35,7 +35,8 @@ def render(trace: list[dict], grid: np.ndarray, goals: np.ndarray, out: Path, ca
     ax.scatter(goals[:, 1], goals[:, 0], marker="s", s=60, facecolors="none", edgecolors=colors, linewidths=1.5)
     ax.set_xticks([])
     ax.set_yticks([])
-    discs = ax.scatter([], [], s=70, c=colors[:0])
+    start = np.asarray(steps[0]["positions"])
+    discs = ax.scatter(start[:, 1], start[:, 0], s=70, c=colors, edgecolors="black", linewidths=0.5, zorder=3)
     edges: list = []
     title = ax.set_title("")
 
@@ -43,7 +44,6 @@ def render(trace: list[dict], grid: np.ndarray, goals: np.ndarray, out: Path, ca
         rec = steps[k]
         pos = np.asarray(rec["positions"])
         discs.set_offsets(pos[:, ::-1])
-        discs.set_color(colors)
         for line in edges:
             line.remove()
         edges.clear()
