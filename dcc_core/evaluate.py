@@ -9,7 +9,8 @@ maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) an
 communication count (request pairs per episode).
 
 Policies implement ``EpisodePolicy`` (``reset`` per case, ``act`` per step returning actions and
-request pairs): a learned TorchScript policy (``dcc_core.policy.load_policy``), or the built-ins
+request pairs): a learned TorchScript policy or authors' state_dict (``dcc_core.policy.load_any_policy``),
+or the built-ins
 ``expert`` (the centralized plan of ``dcc_core.expert.solve``, executed step by step; no plan within
 the time limit counts as a failure) and ``follow`` (each agent steps along its own shortest path,
 ties broken by action order, no coordination).
@@ -111,13 +112,14 @@ class LearnedPolicy:
     def __init__(self, path: str, comm_mode: str | None, form: str | None) -> None:
         import torch  # only learned policies need torch; keeps the built-ins light in every worker
 
-        from dcc_core.policy import configure_determinism, load_policy, per_agent_step
+        from dcc_core.policy import configure_determinism, load_any_policy, per_agent_step
 
         # One intra-op thread (one process per core already) and deterministic kernels, so a trace
-        # matches the ROS swarm's bit for bit. load_policy rejects a file that is no policy, or one
-        # whose observation shape or format version differs from this world's, with a one-line error.
+        # matches the ROS swarm's bit for bit. A policy file, or a state_dict in the authors' format
+        # (their 128000.pth) converted on the fly; anything else, or a file whose observation shape or
+        # format version differs from this world's, is refused with a one-line error.
         configure_determinism(1)
-        self.policy = load_policy(path)
+        self.policy = load_any_policy(path, comm_mode or "dcc")
         self.comm_mode = comm_mode or str(self.policy.comm_mode)
         self.form = form or "batched"
         self._torch = torch

@@ -180,7 +180,7 @@ def run_main(capsys: pytest.CaptureFixture, args: list[str]) -> tuple[int, str]:
         (["--policy", "follow", "--test-set", "{set}", "--cases", "two"], "expected a positive integer"),
         (["--policy", "follow", "--test-set", "{set}", "--cases", "99"], "--cases 99 exceeds the 4 cases"),
         (["--policy", "follow", "--test-set", "{set}", "--comm-mode", "dcc"], "apply to learned policies"),
-        (["--policy", "{bad}", "--test-set", "{set}"], "is not a TorchScript policy file"),
+        (["--policy", "{bad}", "--test-set", "{set}"], "is not a PyTorch state_dict file"),
         (["--policy", "follow", "--test-set", "{bad}"], "case 0: start of agent 0"),
     ],
 )
@@ -311,3 +311,16 @@ def test_policy_with_another_observation_shape_is_rejected(tmp_path: Path, livel
     code, err = run_main(capsys, ["--policy", str(other), "--test-set", str(tiny_sets[0])])
     assert code != 0 and err.count("\n") == 1
     assert "expects observations of shape [6, 11, 11]" in err
+
+
+def test_authors_state_dict_runs_like_the_exported_policy(tmp_path: Path, crowded_set: Path,
+                                                          lively_policy: Path) -> None:
+    """dcc-eval --policy takes a state_dict in the authors' format (their 128000.pth) as well."""
+    import torch
+
+    from dcc_core.model import DCCNet, make_lively
+
+    torch.save(make_lively(DCCNet(), seed=3).state_dict(), tmp_path / "128000.pth")
+    _, from_pth = run_learned(tmp_path / "128000.pth", crowded_set, tmp_path / "pth", "--form", "per-agent")
+    _, from_pt = run_learned(lively_policy, crowded_set, tmp_path / "pt", "--form", "per-agent")
+    assert from_pth == from_pt and any(rec["requests"] for rec in from_pt)
