@@ -9,6 +9,7 @@ import os
 import random
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,18 @@ MAX_STEPS = 24  # swarm tests compare the first steps; an untrained policy would
 def _free_domain_id() -> int:
     # Fast DDS maps a domain id to UDP ports; 0..101 is the range every platform accepts.
     return random.SystemRandom().randrange(1, 101)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread() -> Iterator[None]:
+    # One intra-op thread: per-agent work is tiny, and on a shared 2-core machine a second OpenMP
+    # thread mostly waits at barriers. Restored after each module for tests that choose their own.
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture

@@ -23,15 +23,6 @@ from dcc_core.world import MAPFWorld
 Q_TOLERANCE = 1e-5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    # One intra-op thread: per-agent work is tiny, and on a shared 2-core machine a second OpenMP
-    # thread mostly waits at barriers. Restored afterwards for the other test modules.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 EXPECTED_SHAPES: dict[str, tuple[int, ...]] = {
     "obs_encoder.0.weight": (64, 6, 3, 3), "obs_encoder.0.bias": (64,),
     "obs_encoder.2.weight": (128, 64, 3, 3), "obs_encoder.2.bias": (128,),

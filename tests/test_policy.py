@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,16 +31,6 @@ Q_TOLERANCE = 1e-5
 HIDDEN_TOLERANCE = 5e-5
 NEAR_TIE = 1e-5
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    # One intra-op thread: per-agent work is tiny, and on a shared 2-core machine a second OpenMP
-    # thread mostly waits at barriers. Restored afterwards for the other test modules.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
