@@ -46,6 +46,7 @@ class StepCounts:
     messages: int = 0
     bytes: int = 0
     pairs: list[list[int]] = field(default_factory=list)
+    late: bool = False
 
 
 def msg_definitions_dir() -> Path:
@@ -103,7 +104,7 @@ class MonitorNode(Node):
         self.key = swarm_key()
         self.seen: set[tuple] = set()
         self.flushed: dict[int, int] = {}  # episode -> last step written out
-        self.finished_episodes: set[int] = set()
+        self.closed_episodes: set[int] = set()
         self.steps_file = None
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +124,10 @@ class MonitorNode(Node):
     def _counts(self, episode: int, step: int) -> StepCounts:
         key = (episode, step)
         if key not in self.steps:
-            self.steps[key] = StepCounts(episode, step)
+            # A message of a step already written out: a writer created mid-episode is matched late and
+            # delivers its history then. It is genuine traffic, so it is counted, in a "late" line.
+            late = step <= self.flushed.get(episode, -1)
+            self.steps[key] = StepCounts(episode, step, late=late)
         return self.steps[key]
 
     def _decode(self, topic: str, data: bytes, msg_type: type) -> object | None:
@@ -140,8 +144,8 @@ class MonitorNode(Node):
         if not verify(self.key, kind, msg):
             self.rejected[f"{kind}-bad-mac"] += 1
             return False
-        if msg.step <= self.flushed.get(msg.episode_id, -1):
-            self.rejected[f"{kind}-after-its-step-closed"] += 1
+        if msg.episode_id in self.closed_episodes:
+            self.rejected[f"{kind}-after-its-episode-closed"] += 1
             return False
         ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id)
         if ident in self.seen:
@@ -185,11 +189,12 @@ class MonitorNode(Node):
             return
         if msg.state in (EpisodeStatus.SUCCEEDED, EpisodeStatus.TIMED_OUT, EpisodeStatus.ABORTED):
             # Give the last step's messages a moment (they travel on other topics), then close the episode.
-            self.finished_episodes.add(msg.episode_id)
             timer = None
 
             def close_episode() -> None:
                 self.flush(lambda key: key[0] == msg.episode_id)
+                self.closed_episodes.add(msg.episode_id)
+                self.seen = {k for k in self.seen if k[1] != msg.episode_id}
                 timer.cancel()
 
             timer = self.create_timer(1.0, close_episode)
@@ -207,10 +212,9 @@ class MonitorNode(Node):
                 value = getattr(c, name)
                 self.totals[name] += value
                 ep[name] += value
-            ep["steps_seen"] += 1
+            ep["steps_seen"] += not c.late
             if self.steps_file is not None:
                 self.steps_file.write(json.dumps(asdict(c)) + "\n")
-            self.seen = {k for k in self.seen if (k[1], k[2]) != key}
             self.flushed[c.episode] = max(self.flushed.get(c.episode, -1), c.step)
             out = CommStats(episode_id=c.episode, step=c.step, requests=c.requests, declines=c.declines,
                             replies=c.replies, messages=c.messages, bytes=c.bytes)
