@@ -30,9 +30,10 @@ from pathlib import Path
 from typing import TypeVar
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-from dcc_core.grid import OBS_SHAPE
+from dcc_core.grid import FOV_RADIUS, FOV_SIZE, OBS_SHAPE
 from dcc_core.model import COMM_MODES, DCCNet, offset_index
 
 POLICY_FORMAT = "dcc-policy"
@@ -62,6 +63,18 @@ class DCCPolicy(DCCNet):
         self.comm_mode = comm_mode
         self.version = POLICY_FORMAT_VERSION
         self.obs_shape = list(OBS_SHAPE)
+        # Gather indices of the per-agent encoder (constants, not buffers: they stay out of the
+        # state_dict, which must keep the authors' keys).
+        self.im2col_1, self.im2col_2, self.im2col_3, self.flatten_4 = _encoder_indices()
+        self.leaky_slope = float(self.obs_encoder[1].negative_slope)
+        self.per_agent_weights = _unprepared()  # prepare_per_agent(); derived from the weights, no state_dict entry
+        obs_size, cells = OBS_SHAPE[0] * OBS_SHAPE[1] * OBS_SHAPE[2], OBS_SHAPE[1] * OBS_SHAPE[2]
+        self.copy_cells = torch.arange(1, cells) * obs_size + FOV_RADIUS * (FOV_SIZE + 1)
+
+    def load_state_dict(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201 (nn.Module's signature)
+        result = super().load_state_dict(*args, **kwargs)
+        self.per_agent_weights = _unprepared()  # rebuilt from the new weights at the next per-agent call
+        return result
 
     def _mode(self, comm_mode: str) -> str:
         mode = comm_mode if comm_mode != "" else self.comm_mode
@@ -82,9 +95,9 @@ class DCCPolicy(DCCNet):
             raise ValueError(name + " offsets must be integers, got " + str(offsets.dtype))
         if offsets.shape[0] > 0:
             chebyshev = offsets.abs().amax(1)
-            bad = (chebyshev > self.fov_radius) | (chebyshev == 0)
-            if bool(bad.any()):
-                k = int(torch.nonzero(bad)[0, 0])
+            nearest, farthest = torch.aminmax(chebyshev)
+            if int(nearest) == 0 or int(farthest) > self.fov_radius:
+                k = int(torch.nonzero((chebyshev > self.fov_radius) | (chebyshev == 0))[0, 0])
                 raise ValueError(name + " offsets must be non-zero and within the field of view (radius "
                                  + str(self.fov_radius) + "), got (" + str(int(offsets[k, 0])) + ", "
                                  + str(int(offsets[k, 1])) + ") at row " + str(k))
@@ -105,21 +118,26 @@ class DCCPolicy(DCCNet):
             raise ValueError("nbr_offsets must have shape (k, 2), got " + str(list(nbr_offsets.shape)))
         self._check_offsets("neighbour", nbr_offsets)
         dtype = self.state.weight.dtype
-        obs = obs.to(dtype)
-        last_act = last_act.to(dtype)
+        flat_obs = obs.to(dtype).reshape(1, -1)
+        last_act = last_act.to(dtype).unsqueeze(0)
+        hidden = hidden.unsqueeze(0)
         offsets = nbr_offsets.to(torch.long)
         num_nbrs = offsets.shape[0]
         if mode == "dcc" and num_nbrs > 0:
             # Decision causal unit: the raw observation and one copy per neighbour with its cell of
             # channel 0 zeroed, all with the same h; requests go where the greedy action changes.
-            copies = obs.unsqueeze(0).repeat(num_nbrs + 1, 1, 1, 1)
-            cells = offsets + self.fov_radius
-            copies[torch.arange(1, num_nbrs + 1), 0, cells[:, 0], cells[:, 1]] = 0.0
-            h = self.recurrent(self.encode(copies, last_act.unsqueeze(0).expand(num_nbrs + 1, self.num_actions)),
-                               hidden.unsqueeze(0).expand(num_nbrs + 1, self.hidden_size))
+            copies = flat_obs.expand(num_nbrs + 1, flat_obs.shape[1]).contiguous()
+            # flat index of (copy s + 1, channel 0, dx + r, dy + r) = copy_cells[s] + dx * 9 + dy
+            if num_nbrs <= self.copy_cells.shape[0]:
+                base = self.copy_cells[:num_nbrs]
+            else:  # more neighbours than FOV cells: only possible with repeated offsets
+                base = torch.arange(1, num_nbrs + 1) * flat_obs.shape[1] + self.fov_radius * (self.fov_size + 1)
+            copies.view(-1).index_fill_(0, base + offsets[:, 0] * self.fov_size + offsets[:, 1], 0.0)
+            h = self._embed(copies, last_act.expand(num_nbrs + 1, self.num_actions),
+                            hidden.expand(num_nbrs + 1, self.hidden_size))
             temporary = self.q_values(h).argmax(1)
             return h[0], temporary[1:] != temporary[0]
-        e = self.recurrent(self.encode(obs.unsqueeze(0), last_act.unsqueeze(0)), hidden.unsqueeze(0))[0]
+        e = self._embed(flat_obs, last_act, hidden)[0]
         request_mask = torch.zeros(num_nbrs, dtype=torch.bool, device=obs.device)
         if mode == "rr-n2" and num_nbrs > 0:
             dist2 = (offsets * offsets).sum(1)
@@ -127,6 +145,55 @@ class DCCPolicy(DCCNet):
             chosen = torch.topk(key, min(self.rr_num_neighbours, num_nbrs), largest=False).indices
             request_mask[chosen] = True
         return e, request_mask
+
+    @torch.jit.export
+    def prepare_per_agent(self) -> None:
+        """Lay out the weights for the per-agent functions' small GEMMs: each conv weight as a
+        (in*9, out) matrix and each GRU weight transposed, contiguous (MKL runs x @ w 1.1-1.5x
+        faster on 1-9 rows than x @ w.t()). Not part of the state_dict and not differentiable.
+        :class:`Policy` calls it at load; otherwise the first per-agent call does. Call it again
+        after changing the weights in place (``load_state_dict`` resets it)."""
+        operands: list[Tensor] = []
+        for weight, bias in ((self.obs_encoder[0].weight, self.obs_encoder[0].bias),
+                             (self.obs_encoder[2].weight, self.obs_encoder[2].bias),
+                             (self.obs_encoder[4].weight, self.obs_encoder[4].bias),
+                             (self.obs_encoder[6].weight, self.obs_encoder[6].bias)):
+            if bias is None:
+                raise ValueError("the observation encoder's convolutions must have biases")
+            # F.linear(x, w) computes x @ w.t(): w = the contiguous transpose, seen transposed
+            operands.append(weight.detach().reshape(weight.shape[0], -1).t().contiguous().t())
+            operands.append(bias.detach())
+        gru = self.recurrent
+        operands += [gru.weight_ih.detach().t().contiguous().t(), gru.weight_hh.detach().t().contiguous().t()]
+        self.per_agent_weights = operands
+
+    def _embed(self, flat_obs: Tensor, last_act: Tensor, hidden: Tensor) -> Tensor:
+        """(b,486), (b,5), (b,256) -> e (b,256): ``recurrent(encode(obs, last_act), hidden)``."""
+        x = torch.cat([self._encode_few(flat_obs), last_act], 1)
+        w = self.per_agent_weights
+        return torch.gru_cell(x, hidden, w[8], w[9], self.recurrent.bias_ih, self.recurrent.bias_hh)
+
+    def _encode_few(self, flat_obs: Tensor) -> Tensor:
+        """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
+        observations of one agent, each conv as an index_select (im2col) and one GEMM.
+
+        oneDNN's convolutions are tuned for large batches; on 1-9 observations MKL's GEMM on the
+        gathered patches, with the weight pre-transposed, is about 2x faster. Activations stay
+        channels-last between the layers. Same values as the batched encoder up to float rounding
+        (another summation order).
+        """
+        if self.per_agent_weights[0].numel() == 0:
+            self.prepare_per_agent()
+        w = self.per_agent_weights
+        b = flat_obs.shape[0]
+        x = F.linear(_gather(flat_obs, self.im2col_1).view(b * 49, 54), w[0], w[1])
+        x = F.leaky_relu_(x, self.leaky_slope).view(b, -1)
+        x = F.linear(_gather(x, self.im2col_2).view(b * 25, 576), w[2], w[3])
+        x = F.leaky_relu_(x, self.leaky_slope).view(b, -1)
+        x = F.linear(_gather(x, self.im2col_3).view(b * 9, 1152), w[4], w[5])
+        x = F.leaky_relu_(x, self.leaky_slope).view(b, -1)
+        x = F.linear(_gather(x, self.flatten_4).view(b, 1728), w[6], w[7])
+        return F.leaky_relu_(x, self.leaky_slope)
 
     @torch.jit.export
     def answer(self, e_self: Tensor, req_msgs: Tensor, req_offsets: Tensor) -> Tensor:
@@ -161,6 +228,40 @@ class DCCPolicy(DCCNet):
                      comm_mode: str = "") -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """= DCCNet.step: (actions (n,), q (n,5), requests (r,2) sorted, hidden_next (n,256))."""
         return self.step(obs, last_act, positions, hidden, self._mode(comm_mode))
+
+
+def _gather(x: Tensor, index: Tensor) -> Tensor:
+    """x (b, n) -> x[:, index] (b, len(index)); for one row through the faster 1-D index_select."""
+    if x.shape[0] == 1:
+        return x.view(-1).index_select(0, index)
+    return x.index_select(1, index)
+
+
+def _unprepared() -> list[Tensor]:
+    return [torch.empty(0) for _ in range(10)]  # non-empty, so TorchScript infers List[Tensor]
+
+
+def _encoder_indices() -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Gather indices for :meth:`DCCPolicy._encode_few` (valid, 3x3 kernels, stride 1).
+
+    Layer 1 reads the (6,9,9) observation (channels first); layers 2-3 read the previous GEMM's
+    output, channels last ((h*W + w)*C + c). Each patch row is ordered (c, kh, kw), the order of
+    ``conv.weight.view(out, -1)``; the last index turns the (3,3,192) channels-last activations into
+    the (192,3,3) flattening of the last conv's weight.
+    """
+    def patches(channels: int, size: int, channels_last: bool) -> Tensor:
+        out = size - 2
+        h = torch.arange(out).view(out, 1, 1, 1, 1)
+        w = torch.arange(out).view(1, out, 1, 1, 1)
+        c = torch.arange(channels).view(1, 1, channels, 1, 1)
+        kh = torch.arange(3).view(1, 1, 1, 3, 1)
+        kw = torch.arange(3).view(1, 1, 1, 1, 3)
+        if channels_last:
+            return (((h + kh) * size + (w + kw)) * channels + c).reshape(-1)
+        return (c * size * size + (h + kh) * size + (w + kw)).reshape(-1)
+
+    flatten = (torch.arange(9).view(1, 9) * 192 + torch.arange(192).view(192, 1)).reshape(-1)
+    return patches(OBS_SHAPE[0], OBS_SHAPE[1], False), patches(64, 7, True), patches(128, 5, True), flatten
 
 
 def _check_comm_mode(comm_mode: str) -> None:
@@ -226,6 +327,8 @@ class Policy:
         self.fov_radius = int(module.fov_radius)
         for parameter in module.parameters():
             parameter.requires_grad_(False)
+        if hasattr(module, "prepare_per_agent"):  # files written before it existed prepare nothing
+            module.prepare_per_agent()
 
     def propose(self, obs: Tensor, last_act: Tensor, nbr_offsets: Tensor, hidden: Tensor,
                 comm_mode: str = "") -> tuple[Tensor, Tensor]:
@@ -338,7 +441,7 @@ def per_agent_step(policy: Policy | DCCPolicy | torch.jit.ScriptModule, obs: Ten
                          f"{list(obs.shape)}, {list(last_act.shape)}, {list(positions.shape)}, {list(hidden.shape)}")
     positions = positions.to(torch.long)
     offsets, in_view = _fov_neighbours(positions, int(policy.fov_radius))
-    with torch.no_grad():
+    with torch.inference_mode():  # the outputs below are built outside it: ordinary tensors
         neighbours = [torch.nonzero(in_view[i]).flatten() for i in range(num_agents)]
         proposals = [policy.propose(obs[i], last_act[i], offsets[i, neighbours[i]], hidden[i], comm_mode)
                      for i in range(num_agents)]

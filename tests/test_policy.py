@@ -139,6 +139,34 @@ def test_scripted_policy_is_bit_identical_to_eager(lively_net: DCCNet, policy: P
         assert all(torch.equal(a, b) for a, b in zip(scripted_out, eager_out, strict=True))
 
 
+def test_per_agent_weights_stay_out_of_the_state_dict_and_follow_the_weights(lively_net: DCCNet, policy: Policy,
+                                                                             policy_file: Path) -> None:
+    # the authors' keys and nothing else, in the eager module and in the file
+    keys = set(DCCNet().state_dict())
+    assert set(policy.state_dict()) == keys
+    eager = DCCPolicy("dcc")
+    eager.load_state_dict(lively_net.state_dict())
+    assert set(eager.state_dict()) == keys
+    inputs = next(world_states(lively_net, seed=16, map_size=12, num_agents=12, steps=1))
+    args = (inputs.obs, inputs.last_act, inputs.positions, inputs.hidden)
+    expected = per_agent_step(policy, *args)
+    # a file loaded without dcc_core (no prepare_per_agent call) lays the weights out on its first call
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        raw = torch.jit.load(str(policy_file))
+    assert raw.per_agent_weights[0].numel() == 0
+    assert all(torch.equal(a, b) for a, b in zip(per_agent_step(raw, *args), expected, strict=True))
+    # load_state_dict drops the layout of the old weights
+    eager.eval()
+    per_agent_step(eager, *args)
+    eager.load_state_dict(make_lively(DCCNet(), seed=4).state_dict())
+    fresh = DCCPolicy("dcc")
+    fresh.load_state_dict(make_lively(DCCNet(), seed=4).state_dict())
+    fresh.eval()
+    assert all(torch.equal(a, b) for a, b in zip(per_agent_step(eager, *args), per_agent_step(fresh, *args),
+                                                 strict=True))
+
+
 def test_per_agent_functions_edge_cases(policy: Policy, lively_net: DCCNet) -> None:
     inputs = next(world_states(lively_net, seed=14, map_size=12, num_agents=6, steps=1))
     none_offsets = torch.zeros(0, 2, dtype=torch.long)
