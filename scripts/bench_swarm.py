@@ -29,33 +29,56 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
 
 
-def sample_pss(root_pid: int, stop: threading.Event, samples: dict[int, float]) -> None:
-    """Peak PSS (MiB) of every agent process under the launcher."""
+ROLES = {"dcc_ros.agent_node": "agents", "dcc_ros.sim_node": "sim", "dcc_ros.monitor_node": "monitor"}
+
+
+def sample_children(root_pid: int, trace: Path, stop: threading.Event, pss: dict[int, float],
+                    cpu: list[tuple[int, dict[str, float]]]) -> None:
+    """Peak PSS (MiB) of every agent process under the launcher, and (steps done, CPU seconds per role)
+    samples, so that the CPU cost of a step can be told apart from start-up."""
     try:
         launcher = psutil.Process(root_pid)
     except psutil.NoSuchProcess:
         return
     while not stop.is_set():
+        roles: dict[str, float] = {}
         try:
             for child in launcher.children(recursive=True):
-                if "dcc_ros.agent_node" not in " ".join(child.cmdline()):
+                cmd = " ".join(child.cmdline())
+                role = next((r for key, r in ROLES.items() if key in cmd), None)
+                if role is None:
                     continue
-                pss = child.memory_full_info().pss / 2**20
-                samples[child.pid] = max(samples.get(child.pid, 0.0), pss)
-        except (psutil.NoSuchProcess, psutil.AccessDenied):
+                t = child.cpu_times()
+                roles[role] = roles.get(role, 0.0) + t.user + t.system
+                if role == "agents":
+                    pss[child.pid] = max(pss.get(child.pid, 0.0), child.memory_full_info().pss / 2**20)
+            steps = sum(1 for _ in trace.open()) if trace.exists() else 0
+            cpu.append((steps, roles))
+        except (psutil.NoSuchProcess, psutil.AccessDenied, OSError):
             pass
-        stop.wait(1.0)
+        stop.wait(0.5)
 
 
-def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_process: int, out: Path,
+def cpu_ms_per_step(samples: list[tuple[int, dict[str, float]]]) -> dict[str, float]:
+    """CPU milliseconds per step of each role between the first sample past step 2 and the last sample
+    before the episode ended (the children's CPU clocks stop when they exit)."""
+    running = [(n, r) for n, r in samples if n >= 2 and set(r) == set(ROLES.values())]
+    if len(running) < 2 or running[-1][0] <= running[0][0]:
+        return {}
+    (n0, r0), (n1, r1) = running[0], running[-1]
+    return {role: round((r1[role] - r0[role]) * 1e3 / (n1 - n0), 1) for role in r0}
+
+
+def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_process: int, executor: str, out: Path,
               env: dict[str, str]) -> dict:
     cmd = [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
            "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
-           "--out", str(out), "--quiet", "--start-timeout", "300"]
+           "--executor", executor, "--out", str(out), "--quiet", "--start-timeout", "300"]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    stop, pss = threading.Event(), {}
-    sampler = threading.Thread(target=sample_pss, args=(proc.pid, stop, pss), daemon=True)
+    stop, pss, cpu = threading.Event(), {}, []
+    sampler = threading.Thread(target=sample_children, args=(proc.pid, out / "trace.jsonl", stop, pss, cpu),
+                               daemon=True)
     sampler.start()
     output, _ = proc.communicate(timeout=1800)
     stop.set()
@@ -70,7 +93,8 @@ def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_proce
             "pss_mib_per_agent_process": round(statistics.median(pss.values()), 1) if pss else None,
             "requests_per_step": round(summary["requests"] / steps, 2),
             "messages_per_step": round(summary["messages"] / steps, 2),
-            "bytes_per_step": round(summary["bytes"] / steps, 1), "timeouts": summary["timeouts"]}
+            "bytes_per_step": round(summary["bytes"] / steps, 1), "timeouts": summary["timeouts"],
+            "cpu_ms_per_step": cpu_ms_per_step(cpu)}
 
 
 def in_process_ms_per_step(policy_path: Path, test_set: Path, mode: str, max_steps: int) -> float:
@@ -105,6 +129,8 @@ def main() -> int:
     ap.add_argument("--modes", nargs="+", default=["dcc", "rr-n2"])
     ap.add_argument("--max-steps", type=int, default=64)
     ap.add_argument("--agents-per-process", type=int, default=1)
+    ap.add_argument("--executors", nargs="+", default=["events"], choices=["events", "single"],
+                    help="rclpy executors to compare (dcc-swarm --executor)")
     ap.add_argument("--runs", type=int, default=1, help="swarm runs per setting (the median is reported)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
     args = ap.parse_args()
@@ -117,26 +143,30 @@ def main() -> int:
     for n in args.agents:
         test_set = ROOT / "data" / "testsets" / f"40length_{n}agents_0.3density.pth.gz"
         for mode in args.modes:
-            runs = []
-            for _ in range(args.runs):
-                with tempfile.TemporaryDirectory() as tmp:
-                    runs.append(run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
-                                          Path(tmp) / "swarm", env))
-            swarm = sorted(runs, key=lambda r: r["step_ms_median"])[len(runs) // 2]
             baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps)
-            row = {"agents": n, "mode": mode, **swarm, "in_process_ms_per_step": round(baseline, 2),
-                   "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    header = ("| N | mode | steps | step ms median | p95 | in-process ms | ratio | matched after s | PSS MiB/process "
-              "| requests/step | messages/step | bytes/step | timeouts |")
+            for executor in args.executors:
+                runs = []
+                for _ in range(args.runs):
+                    with tempfile.TemporaryDirectory() as tmp:
+                        runs.append(run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
+                                              executor, Path(tmp) / "swarm", env))
+                swarm = sorted(runs, key=lambda r: r["step_ms_median"])[len(runs) // 2]
+                row = {"agents": n, "mode": mode, "executor": executor, **swarm,
+                       "in_process_ms_per_step": round(baseline, 2),
+                       "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    header = ("| N | mode | executor | steps | step ms median | p95 | in-process ms | ratio | matched after s "
+              "| PSS MiB/process | requests/step | messages/step | bytes/step | timeouts "
+              "| CPU ms/step: agents / sim / monitor |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for r in rows:
-        lines.append(f"| {r['agents']} | {r['mode']} | {r['steps']} | {r['step_ms_median']:.1f} "
+        lines.append(f"| {r['agents']} | {r['mode']} | {r['executor']} | {r['steps']} | {r['step_ms_median']:.1f} "
                      f"| {r['step_ms_p95']:.1f} "
                      f"| {r['in_process_ms_per_step']:.1f} | {r['ratio']} | {r['matched_after_s']:.1f} "
                      f"| {r['pss_mib_per_agent_process']} | {r['requests_per_step']} | {r['messages_per_step']} "
-                     f"| {r['bytes_per_step']} | {r['timeouts']} |")
+                     f"| {r['bytes_per_step']} | {r['timeouts']} "
+                     f"| {' / '.join(str(r['cpu_ms_per_step'].get(k, '-')) for k in ('agents', 'sim', 'monitor'))} |")
     table = "\n".join(lines)
     print(table)
     (args.out / "bench_swarm.md").write_text(table + "\n")

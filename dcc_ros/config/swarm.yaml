@@ -9,10 +9,12 @@ dcc_sim:
     step_deadline_s: 10.0
     lost_after_steps: 2
     resolution: 1.0       # metres per cell of the OccupancyGrid
+    executor: events      # every node: events (rclpy's C++ EventsExecutor) or single (SingleThreadedExecutor)
 dcc_monitor:
   ros__parameters:
     num_agents: 8
     out_dir: out/monitor
+    executor: events
 /**:
   ros__parameters:
     policy: models/dcc_policy.pt
@@ -20,3 +22,4 @@ dcc_monitor:
     comm_mode: ""         # empty: the mode recorded in the policy file
     request_timeout_s: 2.0
     reply_timeout_s: 2.0
+    executor: events

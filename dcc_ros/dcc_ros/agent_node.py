@@ -25,7 +25,7 @@ import torch
 from dcc_msgs.msg import Action, EpisodeStatus, Observation, Reply, Request
 from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Bool
 from visualization_msgs.msg import Marker, MarkerArray
@@ -48,12 +48,14 @@ from .common import (
     float_array,
     goal_pose_topic,
     inbox_qos,
+    make_executor,
     markers_topic,
     observation_topic,
     ready_topic,
     reply_topic,
     request_topic,
     sign,
+    spin_while,
     swarm_key,
     vector_of,
     verify,
@@ -78,10 +80,6 @@ class StepWork:
     e1: torch.Tensor | None = None
     timed_out: set[int] = field(default_factory=set)
     done: bool = False
-
-    @property
-    def key(self) -> tuple[int, int]:
-        return (self.obs.episode_id, self.obs.step)
 
 
 @dataclass
@@ -485,13 +483,14 @@ def main(argv: list[str] | None = None) -> int:
     host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
     host.declare_parameter("policy", "")
     host.declare_parameter("precreate_publishers", True)
+    host.declare_parameter("executor", "events")
     defaults = AgentConfig()
     for name, value in vars(defaults).items():
         host.declare_parameter(name, value)
     g = host.get_parameter
-    executor = SingleThreadedExecutor()
     nodes: list[AgentNode] = []
     try:
+        executor = make_executor(str(g("executor").value))
         raw_ids = g("agent_ids").value
         ids = parse_ids(",".join(map(str, raw_ids)) if isinstance(raw_ids, list | tuple) else str(raw_ids))
         policy_path = str(g("policy").value)
@@ -515,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     host.get_logger().info(f"agents {ids} ready ({nodes[0].comm_mode}, policy {policy_path})")
     try:
-        executor.spin()
+        spin_while(executor, period_s=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

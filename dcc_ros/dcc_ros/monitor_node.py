@@ -35,6 +35,9 @@ from .common import (
     verify,
 )
 
+DRAIN_QUIET_S = 2.0  # an ended episode closes after this long without one of its messages...
+DRAIN_MAX_S = 60.0  # ...or after this long at most, counted or not
+
 
 @dataclass
 class StepCounts:
@@ -105,6 +108,8 @@ class MonitorNode(Node):
         self.seen: set[tuple] = set()
         self.flushed: dict[int, int] = {}  # episode -> last step written out
         self.closed_episodes: set[int] = set()
+        self.draining: dict[int, tuple[int, float]] = {}  # episode -> (requests the sim reported, since)
+        self.last_message: dict[int, float] = {}  # episode -> when its last protocol message arrived
         self.steps_file = None
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -120,6 +125,7 @@ class MonitorNode(Node):
             self.create_subscription(Reply, rep_t, lambda d, t=rep_t: self.on_reply(t, d), qos, raw=True)
         self.create_subscription(EpisodeStatus, STATUS_TOPIC, self.on_status, LATCHED_QOS, raw=True)
         self.stats_pub = self.create_publisher(CommStats, COMM_STATS_TOPIC, EVENT_QOS)
+        self.create_timer(0.1, self.check_drains)
 
     def _counts(self, episode: int, step: int) -> StepCounts:
         key = (episode, step)
@@ -147,6 +153,7 @@ class MonitorNode(Node):
         if msg.episode_id in self.closed_episodes:
             self.rejected[f"{kind}-after-its-episode-closed"] += 1
             return False
+        self.last_message[msg.episode_id] = time.monotonic()
         ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id)
         if ident in self.seen:
             self.rejected[f"{kind}-duplicate"] += 1
@@ -155,14 +162,10 @@ class MonitorNode(Node):
         return True
 
     def on_request(self, topic: str, data: bytes) -> None:
-        msg = self._decode(topic, data, Request)
-        if msg is None or not self._genuine("request", msg):
+        msg = self._intake(topic, data, Request, "request")
+        if msg is None:
             return
-        c = self._counts(msg.episode_id, msg.step)
-        c.messages += 1
-        c.bytes += len(data)
-        pair = self.pair_counts[(msg.sender_id, msg.receiver_id)]
-        pair["bytes"] += len(data)
+        c, pair = self._counts(msg.episode_id, msg.step), self.pair_counts[(msg.sender_id, msg.receiver_id)]
         if msg.requested:
             c.requests += 1
             c.pairs.append([msg.sender_id, msg.receiver_id])
@@ -172,36 +175,51 @@ class MonitorNode(Node):
             pair["declines"] += 1
 
     def on_reply(self, topic: str, data: bytes) -> None:
-        msg = self._decode(topic, data, Reply)
-        if msg is None or not self._genuine("reply", msg):
-            return
+        msg = self._intake(topic, data, Reply, "reply")
+        if msg is not None:
+            self._counts(msg.episode_id, msg.step).replies += 1
+            self.pair_counts[(msg.receiver_id, msg.sender_id)]["replies"] += 1  # keyed (requester, receiver)
+
+    def _intake(self, topic: str, data: bytes, msg_type: type, kind: str):  # noqa: ANN202
+        """Decode a protocol message; if it is genuine, count its bytes (per step and per pair) and return it."""
+        msg = self._decode(topic, data, msg_type)
+        if msg is None or not self._genuine(kind, msg):
+            return None
         c = self._counts(msg.episode_id, msg.step)
         c.messages += 1
         c.bytes += len(data)
-        c.replies += 1
-        pair = self.pair_counts[(msg.receiver_id, msg.sender_id)]  # keyed (requester, receiver)
-        pair["replies"] += 1
-        pair["bytes"] += len(data)
+        requester, receiver = (msg.sender_id, msg.receiver_id) if kind == "request" else (msg.receiver_id,
+                                                                                        msg.sender_id)
+        self.pair_counts[(requester, receiver)]["bytes"] += len(data)
+        return msg
 
     def on_status(self, data: bytes) -> None:
         msg = self._decode(STATUS_TOPIC, data, EpisodeStatus)
         if msg is None:
             return
         if msg.state in (EpisodeStatus.SUCCEEDED, EpisodeStatus.TIMED_OUT, EpisodeStatus.ABORTED):
-            # Give the last step's messages a moment (they travel on other topics), then close the episode.
-            timer = None
-
-            def close_episode() -> None:
-                self.flush(lambda key: key[0] == msg.episode_id)
-                self.closed_episodes.add(msg.episode_id)
-                self.seen = {k for k in self.seen if k[1] != msg.episode_id}
-                timer.cancel()
-
-            timer = self.create_timer(1.0, close_episode)
+            # The last messages travel on other topics, and on a loaded machine the monitor may lag far
+            # behind: drain until the requests the agents reported have all been counted, or traffic stops.
+            if msg.episode_id not in self.closed_episodes and msg.episode_id not in self.draining:
+                self.draining[msg.episode_id] = (int(msg.episode_requests), time.monotonic())
         else:
             # Status of step s follows every message of step s-1; keep slack for ordering across topics and
             # for writers created mid-episode, whose history arrives when discovery matches them.
             self.flush(lambda key: key[0] == msg.episode_id and key[1] < int(msg.step) - 3)
+
+    def _counted_requests(self, episode: int) -> int:
+        return self.episodes[episode]["requests"] + sum(c.requests for k, c in self.steps.items() if k[0] == episode)
+
+    def check_drains(self) -> None:
+        now = time.monotonic()
+        for episode, (reported, since) in list(self.draining.items()):
+            quiet = now - max(since, self.last_message.get(episode, since)) > DRAIN_QUIET_S
+            if self._counted_requests(episode) >= reported or quiet or now - since > DRAIN_MAX_S:
+                del self.draining[episode]
+                self.flush(lambda key, ep=episode: key[0] == ep)
+                self.closed_episodes.add(episode)
+                self.seen = {k for k in self.seen if k[1] != episode}
+                self.write_summary()
 
     def flush(self, selected=lambda key: True) -> None:  # noqa: ANN001
         for key in sorted(k for k in self.steps if selected(k)):
@@ -222,6 +240,17 @@ class MonitorNode(Node):
             out.receiver_ids = [p[1] for p in c.pairs]
             self.stats_pub.publish(out)
 
+    def write_summary(self) -> None:
+        """monitor_summary.json: totals, per-episode counts, and which episodes are closed (fully counted)."""
+        if self.out_dir is None:
+            return
+        summary = {"totals": dict(self.totals), "malformed": self.malformed, "rejected": dict(self.rejected),
+                   "episodes": {str(k): dict(v) for k, v in self.episodes.items()},
+                   "closed_episodes": sorted(self.closed_episodes)}
+        tmp = self.out_dir / "monitor_summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        tmp.replace(self.out_dir / "monitor_summary.json")  # readers never see half a file
+
     def close(self) -> None:
         self.flush()
         if self.steps_file is not None:
@@ -235,9 +264,7 @@ class MonitorNode(Node):
             writer.writerow(["requester", "receiver", "requests", "declines", "replies", "bytes"])
             for (i, j), c in sorted(self.pair_counts.items()):
                 writer.writerow([i, j, c["requests"], c["declines"], c["replies"], c["bytes"]])
-        summary = {"totals": dict(self.totals), "malformed": self.malformed, "rejected": dict(self.rejected),
-                   "episodes": {str(k): dict(v) for k, v in self.episodes.items()}}
-        (self.out_dir / "monitor_summary.json").write_text(json.dumps(summary, indent=2))
+        self.write_summary()
 
 
 def main(argv: list[str] | None = None) -> int:

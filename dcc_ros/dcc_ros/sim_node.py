@@ -17,10 +17,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from dcc_msgs.msg import Action, EpisodeStatus, Observation
 from geometry_msgs.msg import Pose, PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid
+from rclpy.executors import Executor
 from rclpy.node import Node
 from std_msgs.msg import Bool
 
@@ -47,6 +47,7 @@ from .common import (
     robot_pose_topic,
     run_node,
     sign,
+    spin_while,
     swarm_key,
     verify,
 )
@@ -366,6 +367,7 @@ class SimNode(Node):
         msg.missing_ids = missing or []
         msg.lost_ids = sorted(self.lost)
         msg.requests = requests
+        msg.episode_requests = self.record.requests if self.record is not None else 0
         if rewards is not None:
             msg.rewards = rewards.astype(np.float32).tolist()
         self.status_pub.publish(msg)
@@ -394,13 +396,11 @@ class SimNode(Node):
         return msg
 
 
-def spin_until_finished(node: SimNode) -> None:
-    while rclpy.ok() and not node.finished:
-        rclpy.spin_once(node, timeout_sec=0.1)
+def spin_until_finished(executor: Executor, node: SimNode) -> None:
+    spin_while(executor, lambda: not node.finished)
     # Let the last status reach late subscribers (it is latched, but the process must live to serve it).
     end = time.monotonic() + 0.5
-    while rclpy.ok() and time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
+    spin_while(executor, lambda: time.monotonic() < end, period_s=0.05)
 
 
 def close(node: SimNode) -> None:

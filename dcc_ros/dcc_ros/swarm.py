@@ -28,7 +28,7 @@ from pathlib import Path
 
 import yaml
 
-from dcc_ros.common import SWARM_KEY_ENV
+from dcc_ros.common import EXECUTORS, SWARM_KEY_ENV
 
 PR_SET_PDEATHSIG = 1
 
@@ -100,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
     ap.add_argument("--no-auth", action="store_true",
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
+    ap.add_argument("--executor", choices=list(EXECUTORS), default="events",
+                    help="rclpy executor of every node (events: the C++ EventsExecutor, cheaper per callback)")
     ap.add_argument("--quiet", action="store_true", help="no per-step line")
     ap.add_argument("--out", required=True, help="output directory")
     return ap
@@ -131,6 +133,8 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
               "inject_drop_rate": args.inject_drop_rate, "inject_delay_s": args.inject_delay, "inject_seed": args.seed,
               "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots"}
     robots = {"num_agents": n, "seed": args.seed}
+    for params in (sim, monitor, agents, robots):
+        params["executor"] = args.executor
     files = {}
     for name, params in (("dcc_sim", sim), ("dcc_monitor", monitor), ("/**", agents), ("dcc_fake_robots", robots)):
         key = "agents" if name == "/**" else name
@@ -170,6 +174,23 @@ def summarize(out: Path, started: float) -> dict:
     summary["episodes"] = rows
     summary["wall_time_s"] = round(time.monotonic() - started, 3)
     return summary
+
+
+def wait_for_monitor(out: Path, timeout_s: float) -> None:
+    """Until the monitor has closed (fully counted) every episode the simulator ran: on a loaded machine it can
+    lag the swarm by many steps, and stopping it early would lose the messages still queued for it."""
+    results, summary = out / "sim_results.jsonl", out / "monitor_summary.json"
+    deadline = time.monotonic() + timeout_s
+    if not results.exists():
+        return
+    ran = {json.loads(ln)["episode_id"] for ln in results.read_text().splitlines() if ln.strip()}
+    while time.monotonic() < deadline:
+        try:
+            if ran <= set(json.loads(summary.read_text()).get("closed_episodes", [])):
+                return
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.1)
 
 
 class Launcher:
@@ -212,6 +233,7 @@ class Launcher:
         """Follow the episode status until the simulator ends; report failed children."""
         import rclpy
         from dcc_msgs.msg import EpisodeStatus
+        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
         from dcc_ros.common import LATCHED_QOS, STATUS_TOPIC
@@ -231,9 +253,11 @@ class Launcher:
                   f"requests {msg.requests:4d}{extra}", flush=True)
 
         node.create_subscription(EpisodeStatus, STATUS_TOPIC, on_status, LATCHED_QOS)
+        executor = SingleThreadedExecutor()  # one status subscription: the plain executor is enough
+        executor.add_node(node)
         try:
             while not self.interrupted:
-                rclpy.spin_once(node, timeout_sec=0.1)
+                executor.spin_once(timeout_sec=0.1)
                 if not self.sim.alive():
                     if self.sim.proc is not None and self.sim.proc.returncode != 0:
                         self.failure = (f"child dcc_sim failed (exit {self.sim.proc.returncode}): "
@@ -319,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         launcher.watch(env)
     finally:
-        time.sleep(1.2)  # the monitor's last steps close 1 s after the final status
+        if not launcher.interrupted and not launcher.failure:
+            wait_for_monitor(out, timeout_s=90.0)
         launcher.stop_all()
     summary = summarize(out, launcher.started)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

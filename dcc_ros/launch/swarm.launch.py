@@ -13,7 +13,7 @@ from launch_ros.actions import Node
 
 def _nodes(context):  # noqa: ANN001, ANN202
     n = int(LaunchConfiguration("num_agents").perform(context))
-    common = {"num_agents": n}
+    common = {"num_agents": n, "executor": LaunchConfiguration("executor").perform(context)}
     sim = Node(package="dcc_ros", executable="dcc_sim", name="dcc_sim", output="screen", parameters=[{
         **common,
         "map_size": int(LaunchConfiguration("map_size").perform(context)),
@@ -35,5 +35,5 @@ def _nodes(context):  # noqa: ANN001, ANN202
 def generate_launch_description() -> LaunchDescription:
     args = [DeclareLaunchArgument(name, default_value=value) for name, value in (
         ("policy", ""), ("num_agents", "8"), ("map_size", "20"), ("seed", "0"), ("test_set", ""), ("case", "0"),
-        ("comm_mode", ""), ("trace_path", ""), ("out_dir", ""))]
+        ("comm_mode", ""), ("trace_path", ""), ("out_dir", ""), ("executor", "events"))]
     return LaunchDescription([*args, OpaqueFunction(function=_nodes)])

@@ -16,6 +16,8 @@ uint8 state
 uint16 agents_on_goal
 # (requester, receiver) pairs the agents reported for the step just applied.
 uint32 requests
+# All request pairs the agents reported in this episode so far (a monitor drains until it has counted them).
+uint32 episode_requests
 # Agents whose action did not arrive before the step deadline (they stayed put this step).
 uint16[] missing_ids
 # Agents declared lost (no action for several consecutive steps).
