@@ -63,13 +63,14 @@ class DCCPolicy(DCCNet):
         self.comm_mode = comm_mode
         self.version = POLICY_FORMAT_VERSION
         self.obs_shape = list(OBS_SHAPE)
-        # Gather indices of the per-agent encoder (constants, not buffers: they stay out of the
-        # state_dict, which must keep the authors' keys).
-        self.im2col_1, self.im2col_2, self.im2col_3, self.flatten_4 = _encoder_indices()
+        # im2col indices of the per-agent encoder's first layer (a constant, not a buffer: it stays
+        # out of the state_dict, which must keep the authors' keys)
+        self.obs_patches = _observation_patches()
         self.leaky_slope = float(self.obs_encoder[1].negative_slope)
         self.per_agent_weights = _unprepared()  # prepare_per_agent(); derived from the weights, no state_dict entry
         obs_size, cells = OBS_SHAPE[0] * OBS_SHAPE[1] * OBS_SHAPE[2], OBS_SHAPE[1] * OBS_SHAPE[2]
         self.copy_cells = torch.arange(1, cells) * obs_size + FOV_RADIUS * (FOV_SIZE + 1)
+        self.cell_stride = torch.tensor([FOV_SIZE, 1])
 
     def load_state_dict(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201 (nn.Module's signature)
         result = super().load_state_dict(*args, **kwargs)
@@ -132,7 +133,7 @@ class DCCPolicy(DCCNet):
                 base = self.copy_cells[:num_nbrs]
             else:  # more neighbours than FOV cells: only possible with repeated offsets
                 base = torch.arange(1, num_nbrs + 1) * flat_obs.shape[1] + self.fov_radius * (self.fov_size + 1)
-            copies.view(-1).index_fill_(0, base + offsets[:, 0] * self.fov_size + offsets[:, 1], 0.0)
+            copies.view(-1).index_fill_(0, torch.mv(offsets, self.cell_stride) + base, 0.0)
             h = self._embed(copies, last_act.expand(num_nbrs + 1, self.num_actions),
                             hidden.expand(num_nbrs + 1, self.hidden_size))
             temporary = self.q_values(h).argmax(1)
@@ -160,8 +161,9 @@ class DCCPolicy(DCCNet):
                              (self.obs_encoder[6].weight, self.obs_encoder[6].bias)):
             if bias is None:
                 raise ValueError("the observation encoder's convolutions must have biases")
-            # F.linear(x, w) computes x @ w.t(): w = the contiguous transpose, seen transposed
-            operands.append(weight.detach().reshape(weight.shape[0], -1).t().contiguous().t())
+            # patch order (kh, kw, c); F.linear(x, w) computes x @ w.t(): w = the contiguous
+            # transpose, seen transposed
+            operands.append(weight.detach().permute(0, 2, 3, 1).reshape(weight.shape[0], -1).t().contiguous().t())
             operands.append(bias.detach())
         gru = self.recurrent
         operands += [gru.weight_ih.detach().t().contiguous().t(), gru.weight_hh.detach().t().contiguous().t()]
@@ -175,25 +177,27 @@ class DCCPolicy(DCCNet):
 
     def _encode_few(self, flat_obs: Tensor) -> Tensor:
         """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
-        observations of one agent, each conv as an index_select (im2col) and one GEMM.
+        observations of one agent, each conv as one GEMM on its patches (im2col).
 
-        oneDNN's convolutions are tuned for large batches; on 1-9 observations MKL's GEMM on the
-        gathered patches, with the weight pre-transposed, is about 2x faster. Activations stay
-        channels-last between the layers. Same values as the batched encoder up to float rounding
-        (another summation order).
+        oneDNN's convolutions are tuned for large batches; on 1-9 observations MKL's GEMM is about
+        2x faster. Activations stay channels-last (h, w, c) and patch rows are ordered (kh, kw, c),
+        so the patches of layers 2-3 are a strided view of the previous output (runs of 3*c
+        contiguous floats) and the last conv reads that output as it is; the weights are laid out
+        to match by :meth:`prepare_per_agent`. Same values as the batched encoder up to float
+        rounding (another summation order).
         """
         if self.per_agent_weights[0].numel() == 0:
             self.prepare_per_agent()
         w = self.per_agent_weights
         b = flat_obs.shape[0]
-        x = F.linear(_gather(flat_obs, self.im2col_1).view(b * 49, 54), w[0], w[1])
-        x = F.leaky_relu_(x, self.leaky_slope).view(b, -1)
-        x = F.linear(_gather(x, self.im2col_2).view(b * 25, 576), w[2], w[3])
-        x = F.leaky_relu_(x, self.leaky_slope).view(b, -1)
-        x = F.linear(_gather(x, self.im2col_3).view(b * 9, 1152), w[4], w[5])
-        x = F.leaky_relu_(x, self.leaky_slope).view(b, -1)
-        x = F.linear(_gather(x, self.flatten_4).view(b, 1728), w[6], w[7])
-        return F.leaky_relu_(x, self.leaky_slope)
+        if b == 1:
+            patches = flat_obs.view(-1).index_select(0, self.obs_patches)
+        else:
+            patches = flat_obs.index_select(1, self.obs_patches)
+        x = F.leaky_relu_(F.linear(patches.view(b * 49, 54), w[0], w[1]), self.leaky_slope)
+        x = F.leaky_relu_(F.linear(_patches(x, b, 7, 64), w[2], w[3]), self.leaky_slope)
+        x = F.leaky_relu_(F.linear(_patches(x, b, 5, 128), w[4], w[5]), self.leaky_slope)
+        return F.leaky_relu_(F.linear(x.view(b, 1728), w[6], w[7]), self.leaky_slope)
 
     @torch.jit.export
     def answer(self, e_self: Tensor, req_msgs: Tensor, req_offsets: Tensor) -> Tensor:
@@ -230,38 +234,30 @@ class DCCPolicy(DCCNet):
         return self.step(obs, last_act, positions, hidden, self._mode(comm_mode))
 
 
-def _gather(x: Tensor, index: Tensor) -> Tensor:
-    """x (b, n) -> x[:, index] (b, len(index)); for one row through the faster 1-D index_select."""
-    if x.shape[0] == 1:
-        return x.view(-1).index_select(0, index)
-    return x.index_select(1, index)
+def _patches(x: Tensor, b: int, size: int, channels: int) -> Tensor:
+    """x (b*size*size, channels) channels-last activations -> (b*(size-2)^2, 9*channels) 3x3 patches,
+    each row ordered (kh, kw, c): a strided view (kw and c are one contiguous run), copied once."""
+    out = size - 2
+    row = size * channels
+    return x.as_strided([b, out, out, 3, 3 * channels], [size * row, row, channels, row, 1]).reshape(
+        b * out * out, 9 * channels)
 
 
 def _unprepared() -> list[Tensor]:
     return [torch.empty(0) for _ in range(10)]  # non-empty, so TorchScript infers List[Tensor]
 
 
-def _encoder_indices() -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Gather indices for :meth:`DCCPolicy._encode_few` (valid, 3x3 kernels, stride 1).
-
-    Layer 1 reads the (6,9,9) observation (channels first); layers 2-3 read the previous GEMM's
-    output, channels last ((h*W + w)*C + c). Each patch row is ordered (c, kh, kw), the order of
-    ``conv.weight.view(out, -1)``; the last index turns the (3,3,192) channels-last activations into
-    the (192,3,3) flattening of the last conv's weight.
-    """
-    def patches(channels: int, size: int, channels_last: bool) -> Tensor:
-        out = size - 2
-        h = torch.arange(out).view(out, 1, 1, 1, 1)
-        w = torch.arange(out).view(1, out, 1, 1, 1)
-        c = torch.arange(channels).view(1, 1, channels, 1, 1)
-        kh = torch.arange(3).view(1, 1, 1, 3, 1)
-        kw = torch.arange(3).view(1, 1, 1, 1, 3)
-        if channels_last:
-            return (((h + kh) * size + (w + kw)) * channels + c).reshape(-1)
-        return (c * size * size + (h + kh) * size + (w + kw)).reshape(-1)
-
-    flatten = (torch.arange(9).view(1, 9) * 192 + torch.arange(192).view(192, 1)).reshape(-1)
-    return patches(OBS_SHAPE[0], OBS_SHAPE[1], False), patches(64, 7, True), patches(128, 5, True), flatten
+def _observation_patches() -> Tensor:
+    """Index of the first conv's 3x3 patches in a flattened (6,9,9) observation: row (h, w) of the
+    (49, 54) patch matrix holds obs[c, h + kh, w + kw] in (kh, kw, c) order."""
+    channels, size = OBS_SHAPE[0], OBS_SHAPE[1]
+    out = size - 2
+    h = torch.arange(out).view(out, 1, 1, 1, 1)
+    w = torch.arange(out).view(1, out, 1, 1, 1)
+    kh = torch.arange(3).view(1, 1, 3, 1, 1)
+    kw = torch.arange(3).view(1, 1, 1, 3, 1)
+    c = torch.arange(channels).view(1, 1, 1, 1, channels)
+    return (c * size * size + (h + kh) * size + (w + kw)).reshape(-1)
 
 
 def _check_comm_mode(comm_mode: str) -> None:

@@ -14,7 +14,10 @@ communication) and ``lively`` (``make_lively``: agents move and request each oth
 - per-agent latencies: propose with 0, 2, 4, 8 neighbours, answer with 1 and 4 requests, decide with
   0 and 2 replies.
 
-Every figure is the median of ``--runs`` timed repetitions after one warm-up.
+Every figure is the median of ``--runs`` timed repetitions after one warm-up, under
+``torch.inference_mode`` (as ``dcc-eval`` runs both forms). The ``compute / batched`` column is the sum of
+per-agent work over the batched step; the issue's bar for it is 2x (``PER_AGENT_BAR``), checked in the
+last line.
 
     .venv/bin/python scripts/bench_model.py --runs 7
 """
@@ -40,6 +43,7 @@ from dcc_core.policy import Policy, export_policy, load_policy, per_agent_step
 from dcc_core.world import MAPFWorld
 
 AUTHORS_MS_AT_64 = 26.0  # authors' batched code, 64 agents, one thread, untrained weights (published figure)
+PER_AGENT_BAR = 2.0  # the sum of per-agent work for a step must stay within 2x of the batched form
 
 
 @dataclass(frozen=True)
@@ -183,7 +187,7 @@ def bench_latency(policy: Policy, runs: int) -> list[tuple[str, float]]:
     hidden = torch.randn(256, generator=gen).tanh()
     ring = torch.tensor([[0, 1], [1, 0], [0, -1], [-1, 0], [1, 1], [-1, -1], [2, -3], [-4, 4]])
     rows = []
-    with torch.no_grad():
+    with torch.inference_mode():
         for k in (0, 2, 4, 8):
             offsets = ring[:k]
             obs_k = obs.clone()
@@ -217,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     default_net = DCCNet().eval()
     lively_net = make_lively(DCCNet().eval(), cfg.lively_seed)
     rows: list[Row] = []
-    with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
+    with tempfile.TemporaryDirectory() as tmp, torch.inference_mode():
         policies = {name: load_policy(export_policy(net, Path(tmp) / f"{name}.pt"))
                     for name, net in (("default", default_net), ("lively", lively_net))}
         latency = bench_latency(policies["lively"], cfg.runs)
@@ -239,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
     if at_64:
         print(f"\nbatched at 64 agents (default weights): {at_64[0].batched_ms:.1f} ms; authors-style on this machine "
               f"{at_64[0].authors_ms:.1f} ms; published authors' figure {AUTHORS_MS_AT_64:.0f} ms")
+    ratios = [r.per_agent_sum_ms / r.batched_ms for r in rows]
+    over = [f"{r.weights} n={r.agents} ({q:.2f})" for r, q in zip(rows, ratios, strict=True) if q > PER_AGENT_BAR]
+    print(f"sum of per-agent work / batched: {min(ratios):.2f}-{max(ratios):.2f} (bar {PER_AGENT_BAR:.0f}x); "
+          + (f"over the bar: {', '.join(over)}" if over else "all within the bar"))
     return 0
 
 
