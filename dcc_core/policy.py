@@ -134,8 +134,7 @@ class DCCPolicy(DCCNet):
             else:  # more neighbours than FOV cells: only possible with repeated offsets
                 base = torch.arange(1, num_nbrs + 1) * flat_obs.shape[1] + self.fov_radius * (self.fov_size + 1)
             copies.view(-1).index_fill_(0, torch.mv(offsets, self.cell_stride) + base, 0.0)
-            h = self._embed(copies, last_act.expand(num_nbrs + 1, self.num_actions),
-                            hidden.expand(num_nbrs + 1, self.hidden_size))
+            h = self._embed(copies, last_act, hidden)
             temporary = self.q_values(h).argmax(1)
             return h[0], temporary[1:] != temporary[0]
         e = self._embed(flat_obs, last_act, hidden)[0]
@@ -170,10 +169,18 @@ class DCCPolicy(DCCNet):
         self.per_agent_weights = operands
 
     def _embed(self, flat_obs: Tensor, last_act: Tensor, hidden: Tensor) -> Tensor:
-        """(b,486), (b,5), (b,256) -> e (b,256): ``recurrent(encode(obs, last_act), hidden)``."""
-        x = torch.cat([self._encode_few(flat_obs), last_act], 1)
+        """flat_obs (b,486), last_act (1,5), hidden (1,256) -> e (b,256): ``recurrent(encode(obs,
+        last_act), hidden)`` for b observations of one agent. The GRU cell's arithmetic, op for op as
+        ``torch.gru_cell`` (bit-identical for b = 1), with the hidden-state gates computed once."""
+        b = flat_obs.shape[0]
+        x = torch.cat([self._encode_few(flat_obs), last_act.expand(b, last_act.shape[1])], 1)
         w = self.per_agent_weights
-        return torch.gru_cell(x, hidden, w[8], w[9], self.recurrent.bias_ih, self.recurrent.bias_hh)
+        size = self.hidden_size
+        gates_x = F.linear(x, w[8], self.recurrent.bias_ih)
+        gates_h = F.linear(hidden, w[9], self.recurrent.bias_hh)
+        reset_update = torch.sigmoid_(gates_x[:, :2 * size] + gates_h[:, :2 * size])
+        new = torch.tanh_(gates_x[:, 2 * size:] + gates_h[:, 2 * size:] * reset_update[:, :size])
+        return (hidden - new) * reset_update[:, size:] + new
 
     def _encode_few(self, flat_obs: Tensor) -> Tensor:
         """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
