@@ -186,8 +186,8 @@ class DCCPolicy(DCCNet):
         """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
         observations of one agent, each conv as one GEMM on its patches (im2col).
 
-        oneDNN's convolutions are tuned for large batches; on 1-9 observations MKL's GEMM is about
-        2x faster. Activations stay channels-last (h, w, c) and patch rows are ordered (kh, kw, c),
+        oneDNN's convolutions are tuned for large batches; on 1-9 observations MKL's GEMM is
+        1.5-2.2x faster. Activations stay channels-last (h, w, c) and patch rows are ordered (kh, kw, c),
         so the patches of layers 2-3 are a strided view of the previous output (runs of 3*c
         contiguous floats) and the last conv reads that output as it is; the weights are laid out
         to match by :meth:`prepare_per_agent`. Same values as the batched encoder up to float
