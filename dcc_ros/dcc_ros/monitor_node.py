@@ -35,8 +35,9 @@ from .common import (
     verify,
 )
 
-DRAIN_QUIET_S = 2.0  # an ended episode closes after this long without one of its messages...
-DRAIN_MAX_S = 60.0  # ...or after this long at most, counted or not
+DRAIN_SETTLE_S = 0.5  # an ended episode closes when its requests are all counted and this long passed quietly,
+DRAIN_QUIET_S = 2.0  # or after this long without one of its messages,
+DRAIN_MAX_S = 60.0  # or, at the latest, this long after the episode ended
 
 
 @dataclass
@@ -213,8 +214,9 @@ class MonitorNode(Node):
     def check_drains(self) -> None:
         now = time.monotonic()
         for episode, (reported, since) in list(self.draining.items()):
-            quiet = now - max(since, self.last_message.get(episode, since)) > DRAIN_QUIET_S
-            if self._counted_requests(episode) >= reported or quiet or now - since > DRAIN_MAX_S:
+            silent_s = now - max(since, self.last_message.get(episode, since))
+            counted = self._counted_requests(episode) >= reported  # declines have no count to wait for: a pause
+            if (counted and silent_s > DRAIN_SETTLE_S) or silent_s > DRAIN_QUIET_S or now - since > DRAIN_MAX_S:
                 del self.draining[episode]
                 self.flush(lambda key, ep=episode: key[0] == ep)
                 self.closed_episodes.add(episode)
