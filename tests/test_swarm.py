@@ -69,6 +69,19 @@ def test_rr_n2_sends_more_requests_than_dcc(lively_policy: Path, instance_files:
     assert rr["requests"] > 0 and rr["replies"] == rr["requests"]
 
 
+def test_single_threaded_executor_gives_the_same_trace(lively_policy: Path, instance_files: list[Path],
+                                                       ros_env: dict[str, str], tmp_path: Path) -> None:
+    """`--executor single` (rclpy's SingleThreadedExecutor in every node) is the same protocol."""
+    test_set = instance_files[6]
+    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--executor", "single")
+    assert done.returncode == 0, done.stdout + done.stderr
+    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl")
+    swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
+    assert swarm == read_trace(tmp_path / "eval.jsonl")
+    summary = json.loads((tmp_path / "swarm" / "summary.json").read_text())
+    assert summary["requests"] == sum(len(r["requests"]) for r in swarm) > 0
+
+
 def test_bad_agent_parameters_stop_the_node_with_a_clear_error(lively_policy: Path, ros_env: dict[str, str]) -> None:
     done = subprocess.run([str(BIN / "dcc_agent"), "--ros-args", "-p", "agent_ids:=9", "-p", "num_agents:=4",
                            "-p", f"policy:={lively_policy}"], env=ros_env, capture_output=True, text=True, timeout=60)
@@ -77,6 +90,12 @@ def test_bad_agent_parameters_stop_the_node_with_a_clear_error(lively_policy: Pa
     done = subprocess.run([str(BIN / "dcc_agent"), "--ros-args", "-p", "policy:=/nonexistent/policy.pt"],
                           env=ros_env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "/nonexistent/policy.pt" in done.stderr
+    done = subprocess.run([str(BIN / "dcc_agent"), "--ros-args", "-p", "executor:=fast", "-p",
+                           f"policy:={lively_policy}"], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "executor must be one of events, single, got 'fast'" in done.stderr
+    done = subprocess.run([str(BIN / "dcc_monitor"), "--ros-args", "-p", "executor:=fast"], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "dcc_monitor: executor must be one of events, single" in done.stderr
 
 
 def test_launcher_reports_missing_policy(tmp_path: Path, instance_files: list[Path]) -> None:
