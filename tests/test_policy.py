@@ -139,6 +139,23 @@ def test_scripted_policy_is_bit_identical_to_eager(lively_net: DCCNet, policy: P
         assert all(torch.equal(a, b) for a, b in zip(scripted_out, eager_out, strict=True))
 
 
+def test_shared_weights_map_one_file_and_keep_the_outputs_bit_identical(policy_file: Path, policy: Policy,
+                                                                       lively_net: DCCNet, tmp_path: Path) -> None:
+    first, second = load_policy(policy_file), load_policy(policy_file)
+    path = first.share_weights(tmp_path / "shm")
+    assert second.share_weights(tmp_path / "shm") == path and len(list((tmp_path / "shm").iterdir())) == 1
+    for inputs in world_states(lively_net, seed=17, map_size=12, num_agents=12, steps=3):
+        args = (inputs.obs, inputs.last_act, inputs.positions, inputs.hidden)
+        private, shared = per_agent_step(policy, *args), per_agent_step(second, *args)
+        assert all(torch.equal(a, b) for a, b in zip(private, shared, strict=True))
+    # One file, mapped shared: a change through one policy's tensors is seen by the other's.
+    weight = next(second.module.parameters())
+    before = float(weight.view(-1)[0])
+    weight.view(-1)[0] = before + 1.0
+    after = float(weight.view(-1)[0])
+    assert after != before and float(next(first.module.parameters()).view(-1)[0]) == after
+
+
 def test_per_agent_weights_stay_out_of_the_state_dict_and_follow_the_weights(lively_net: DCCNet, policy: Policy,
                                                                              policy_file: Path) -> None:
     # the authors' keys and nothing else, in the eager module and in the file

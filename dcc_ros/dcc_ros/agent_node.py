@@ -484,6 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     host.declare_parameter("policy", "")
     host.declare_parameter("precreate_publishers", True)
     host.declare_parameter("executor", "events")
+    # Agent processes of one machine map one copy of the weights from a file here ("": private copies).
+    host.declare_parameter("shared_weights_dir", "")
     defaults = AgentConfig()
     for name, value in vars(defaults).items():
         host.declare_parameter(name, value)
@@ -497,6 +499,8 @@ def main(argv: list[str] | None = None) -> int:
         if not policy_path:
             raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")
         policy = load_any_policy(policy_path)
+        if str(g("shared_weights_dir").value):
+            policy.share_weights(str(g("shared_weights_dir").value))
         warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
         config = AgentConfig(**{name: g(name).value for name in vars(defaults)})
         for i in ids:
@@ -508,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
             # Endpoints exist before the first step, so discovery is done when the episode starts.
             for node in nodes:
                 node.ensure_peer_publishers(range(num_agents))
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
+    except (ValueError, OSError, RuntimeError) as err:
         print(f"dcc_agent: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2

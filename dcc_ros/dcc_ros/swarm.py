@@ -18,6 +18,7 @@ import ctypes
 import json
 import os
 import secrets
+import shutil
 import signal
 import statistics
 import subprocess
@@ -102,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
     ap.add_argument("--executor", choices=list(EXECUTORS), default="events",
                     help="rclpy executor of every node (events: the C++ EventsExecutor, cheaper per callback)")
+    ap.add_argument("--shared-weights", action=argparse.BooleanOptionalAction, default=True,
+                    help="agent processes map one copy of the policy weights (better use of the caches)")
     ap.add_argument("--quiet", action="store_true", help="no per-step line")
     ap.add_argument("--out", required=True, help="output directory")
     return ap
@@ -133,6 +136,8 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
               "inject_drop_rate": args.inject_drop_rate, "inject_delay_s": args.inject_delay, "inject_seed": args.seed,
               "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots"}
     robots = {"num_agents": n, "seed": args.seed}
+    if args.shared_weights:
+        agents["shared_weights_dir"] = str(out / "weights")
     for params in (sim, monitor, agents, robots):
         params["executor"] = args.executor
     files = {}
@@ -346,6 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         if not launcher.interrupted and not launcher.failure:
             wait_for_monitor(out, timeout_s=90.0)
         launcher.stop_all()
+        shutil.rmtree(out / "weights", ignore_errors=True)  # the shared weights file (a copy of the policy's)
     summary = summarize(out, launcher.started)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if launcher.failure:
