@@ -359,7 +359,7 @@ class Policy:
         each other's 12 MB of weights; one process cycling through 16 copies measured 1.5x slower per
         agent-step. Values, strides and 64-byte alignment are kept, so the outputs stay bit-identical.
         Returns the file; the caller owns `directory` (a run's output folder is a good place)."""
-        tensors = [p for p in self.module.parameters()]
+        tensors = list(self.module.parameters())
         tensors += list(self.module.per_agent_weights) if hasattr(self.module, "per_agent_weights") else []
         spans, offsets, total = [], [], 0
         for t in tensors:

@@ -148,11 +148,16 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
     return files
 
 
-def summarize(out: Path, started: float) -> dict:
-    episodes = []
+def read_episode_records(out: Path) -> list[dict]:
+    """The simulator's episode records (`sim_results.jsonl`, one line per episode); none if it wrote none."""
     results = out / "sim_results.jsonl"
-    if results.exists():
-        episodes = [json.loads(ln) for ln in results.read_text().splitlines() if ln.strip()]
+    if not results.exists():
+        return []
+    return [json.loads(ln) for ln in results.read_text().splitlines() if ln.strip()]
+
+
+def summarize(out: Path, started: float) -> dict:
+    episodes = read_episode_records(out)
     monitor_file = out / "monitor_summary.json"
     monitor = json.loads(monitor_file.read_text()) if monitor_file.exists() else {}
     per_episode = monitor.get("episodes", {})
@@ -184,11 +189,11 @@ def summarize(out: Path, started: float) -> dict:
 def wait_for_monitor(out: Path, timeout_s: float) -> None:
     """Until the monitor has closed (fully counted) every episode the simulator ran: on a loaded machine it can
     lag the swarm by many steps, and stopping it early would lose the messages still queued for it."""
-    results, summary = out / "sim_results.jsonl", out / "monitor_summary.json"
+    summary = out / "monitor_summary.json"
     deadline = time.monotonic() + timeout_s
-    if not results.exists():
+    ran = {record["episode_id"] for record in read_episode_records(out)}
+    if not ran:
         return
-    ran = {json.loads(ln)["episode_id"] for ln in results.read_text().splitlines() if ln.strip()}
     while time.monotonic() < deadline:
         try:
             if ran <= set(json.loads(summary.read_text()).get("closed_episodes", [])):
