@@ -125,3 +125,31 @@ def test_compact_checkpoint_resumes_with_fresh_optimizer(tmp_path):
     assert not resumed.optimizer.state  # moments were dropped: Adam restarts
     resumed.collect(16)
     assert np.isfinite(resumed.update()["loss"])
+
+
+def test_weight_average_and_lr_decay_follow_their_formulas_and_resume(tmp_path):
+    import math
+
+    from dcc_core.train.export import net_from_checkpoint
+
+    config = _tiny_config(ema_decay=0.5, lr=1e-3, lr_final=1e-4, lr_decay_updates=4)
+    trainer = ImitationTrainer(config)
+    trainer.collect(24)
+    start = {k: v.clone() for k, v in trainer.net.state_dict().items()}
+    trainer.update()
+    key = "adv.weight"
+    after_one = trainer.net.state_dict()[key]
+    # One update with decay 0.5: the average sits half-way between the initial and the trained weights.
+    assert torch.allclose(trainer.ema[key], 0.5 * (start[key] + after_one), atol=1e-7)
+    assert not torch.equal(trainer.ema[key], after_one)
+    assert math.isclose(trainer.current_lr(), 1e-4 + 0.5 * 9e-4 * (1 + math.cos(math.pi / 4)))
+    for _ in range(5):
+        trainer.update()
+    assert math.isclose(trainer.current_lr(), 1e-4)  # decayed to lr_final and held there
+    trainer.save(tmp_path / "ckpt.pt")
+    resumed = ImitationTrainer(config)
+    resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
+    assert torch.equal(resumed.ema[key], trainer.ema[key])
+    assert math.isclose(resumed.current_lr(), 1e-4)  # same schedule: the decay is not restarted
+    averaged = net_from_checkpoint(tmp_path / "ckpt.pt", weights="ema")
+    assert torch.equal(averaged.state_dict()[key], trainer.ema[key])

@@ -84,15 +84,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)
     p.add_argument("--comm-mode", default="dcc", choices=("dcc", "rr-n2", "none"))
+    p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
     p = sub.add_parser("quick-eval", help="batched check of a checkpoint on test sets (dcc-eval is the reference)")
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--test-set", type=Path, nargs="+", required=True)
     p.add_argument("--cases", type=int, default=None, help="first N cases of each set")
     p.add_argument("--comm-mode", default="dcc", choices=("dcc", "rr-n2", "none"))
     p.add_argument("--num-threads", type=int, default=2)
+    p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
     p = sub.add_parser("compact", help="small resumable checkpoint (model, curriculum, counters, config)")
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)
+    p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
     return parser
 
 
@@ -117,7 +120,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "export":
         from dcc_core.train.export import export_checkpoint
 
-        export_checkpoint(args.checkpoint, args.out, args.comm_mode)
+        export_checkpoint(args.checkpoint, args.out, args.comm_mode, args.weights)
         print(f"wrote {args.out}")
         return 0
     if args.command == "quick-eval":
@@ -128,7 +131,7 @@ def _run(args: argparse.Namespace) -> int:
         from dcc_core.train.quick_eval import evaluate_net
 
         torch.set_num_threads(args.num_threads)
-        net = net_from_checkpoint(args.checkpoint)
+        net = net_from_checkpoint(args.checkpoint, args.weights)
         for path in args.test_set:
             cases = testsets.load(path)[:args.cases]
             r = evaluate_net(net, cases, args.comm_mode)
@@ -138,7 +141,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "compact":
         from dcc_core.train.export import compact_checkpoint
 
-        size = compact_checkpoint(args.checkpoint, args.out)
+        size = compact_checkpoint(args.checkpoint, args.out, args.weights)
         print(f"wrote {args.out} ({size / 1e6:.1f} MB)")
         return 0
     cls = _config_class(args.command)

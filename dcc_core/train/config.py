@@ -81,6 +81,9 @@ class ImitationConfig:
     batch_size: int = 12  # sequences per update
     dataset_capacity: int = 65536  # aggregated dataset, in learnable steps
     lr: float = 5e-4
+    lr_final: float = 0.0  # > 0: lr decays by cosine from `lr` to this over `lr_decay_updates` after resume
+    lr_decay_updates: int = 0
+    ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (exported with --weights ema)
     grad_clip: float = 40.0
     temperature: float = 0.1  # CE is on Q / temperature so Q gaps stay near return scale
     beta_start: float = 1.0  # probability of executing the expert's action per env step

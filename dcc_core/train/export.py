@@ -15,25 +15,36 @@ from dcc_core.train.common import load_checkpoint, save_atomic
 COMPACT_KEYS = ("kind", "config", "model", "curriculum", "counters", "updates", "rng")
 
 
-def net_from_checkpoint(path: Path | str) -> DCCNet:
+WEIGHTS = {"model": "model", "ema": "ema_model"}  # --weights choice -> checkpoint key
+
+
+def weights_of(state: dict, weights: str = "model") -> dict[str, torch.Tensor]:
+    """The chosen weight set of a checkpoint: the trained ``model`` or its moving average ``ema``."""
+    key = WEIGHTS[weights]
+    if key not in state:
+        raise ValueError(f"checkpoint has no {key!r} weights (train with --ema-decay to keep an average)")
+    return state[key]
+
+
+def net_from_checkpoint(path: Path | str, weights: str = "model") -> DCCNet:
     net = DCCNet()
-    net.load_state_dict(load_checkpoint(path)["model"])
+    net.load_state_dict(weights_of(load_checkpoint(path), weights))
     return net.eval()
 
 
-def export_checkpoint(checkpoint: Path | str, out: Path | str, comm_mode: str = "dcc") -> None:
+def export_checkpoint(checkpoint: Path | str, out: Path | str, comm_mode: str = "dcc", weights: str = "model") -> None:
     """TorchScript policy file (``dcc_core.policy.export_policy``) from a checkpoint's model weights."""
     from dcc_core.policy import export_policy
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    export_policy(net_from_checkpoint(checkpoint), str(out), comm_mode=comm_mode)
+    export_policy(net_from_checkpoint(checkpoint, weights), str(out), comm_mode=comm_mode)
 
 
-def compact_checkpoint(checkpoint: Path | str, out: Path | str) -> int:
-    """Write the resumable compact form of a checkpoint; returns its size in bytes."""
+def compact_checkpoint(checkpoint: Path | str, out: Path | str, weights: str = "model") -> int:
+    """Write the resumable compact form of a checkpoint (``weights`` become its model); returns its size."""
     state = load_checkpoint(checkpoint)
     compact = {k: state[k] for k in COMPACT_KEYS if k in state}
-    compact["model"] = {k: v.contiguous() for k, v in state["model"].items()}
+    compact["model"] = {k: v.contiguous() for k, v in weights_of(state, weights).items()}
     compact["compact"] = True
     out = Path(out)
     save_atomic(compact, out)

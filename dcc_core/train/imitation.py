@@ -12,6 +12,7 @@ scale of returns for stage 2.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,6 +71,12 @@ class ImitationTrainer:
                             frontier_prob=config.frontier_prob),
             self.curriculum, self.rng)
         self.counters = Counters()
+        # Averaged weights: DAgger's greedy rollouts swing by ~20 points of success between nearby checkpoints;
+        # an average over the last few hundred updates is steadier than any one of them.
+        self.ema: dict[str, torch.Tensor] | None = None
+        if config.ema_decay > 0:
+            self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        self.lr_start_update = 0
         self.recent: dict[str, list[float]] = {"success": [], "steps": []}
 
     # ---- the two halves of the loop -------------------------------------------------------------
@@ -107,9 +114,23 @@ class ImitationTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.config.grad_clip)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.current_lr()
         self.optimizer.step()
         self.counters.updates += 1
+        if self.ema is not None:
+            with torch.no_grad():
+                for k, v in self.net.state_dict().items():
+                    self.ema[k].lerp_(v, 1.0 - self.config.ema_decay)
         return {"loss": float(loss.detach()), "accuracy": accuracy, "grad_norm": float(grad_norm)}
+
+    def current_lr(self) -> float:
+        """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` counted from this run's start."""
+        c = self.config
+        if c.lr_final <= 0 or c.lr_decay_updates <= 0:
+            return c.lr
+        frac = min(1.0, (self.counters.updates - self.lr_start_update) / c.lr_decay_updates)
+        return c.lr_final + 0.5 * (c.lr - c.lr_final) * (1.0 + math.cos(math.pi * frac))
 
     # ---- checkpoints ----------------------------------------------------------------------------
     def state_dict(self, with_dataset: bool = False) -> dict[str, Any]:
@@ -117,7 +138,10 @@ class ImitationTrainer:
             "kind": "imitation", "config": to_dict(self.config), "model": self.net.state_dict(),
             "optimizer": self.optimizer.state_dict(), "curriculum": self.curriculum.state_dict(),
             "counters": vars(self.counters).copy(), "rng": rng_state(self.rng),
+            "lr_start_update": self.lr_start_update,
         }
+        if self.ema is not None:
+            state["ema_model"] = {k: v.clone() for k, v in self.ema.items()}
         if with_dataset:
             state["dataset"] = self.dataset.state_dict()
         return state
@@ -133,6 +157,13 @@ class ImitationTrainer:
                                                 self.config.curriculum)
             self.collector.curriculum = self.curriculum
         self.counters = Counters(**state.get("counters", {}))
+        # A resume that changes the schedule starts its decay here; one that keeps it continues it.
+        same_schedule = all(state.get("config", {}).get(k) == getattr(self.config, k)
+                            for k in ("lr", "lr_final", "lr_decay_updates"))
+        self.lr_start_update = state.get("lr_start_update", 0) if same_schedule else self.counters.updates
+        if self.ema is not None:
+            source = state.get("ema_model", state["model"])
+            self.ema = {k: v.detach().clone().float() for k, v in source.items()}
         if "rng" in state:
             set_rng_state(self.rng, state["rng"])
         if "dataset" in state:
