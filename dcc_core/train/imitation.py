@@ -125,7 +125,7 @@ class ImitationTrainer:
         return {"loss": float(loss.detach()), "accuracy": accuracy, "grad_norm": float(grad_norm)}
 
     def current_lr(self) -> float:
-        """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` counted from this run's start."""
+        """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` from this run's start."""
         c = self.config
         if c.lr_final <= 0 or c.lr_decay_updates <= 0:
             return c.lr
