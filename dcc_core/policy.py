@@ -150,11 +150,16 @@ class DCCPolicy(DCCNet):
 
     @torch.jit.export
     def prepare_per_agent(self) -> None:
-        """Lay out the weights for the per-agent functions' small GEMMs: each conv weight as a
-        (in*9, out) matrix and each GRU weight transposed, contiguous (MKL runs x @ w 1.1-1.5x
-        faster on 1-9 rows than x @ w.t()). Not part of the state_dict and not differentiable.
-        :class:`Policy` calls it at load; otherwise the first per-agent call does. Call it again
-        after changing the weights in place (``load_state_dict`` resets it)."""
+        """Lay out the weights for the per-agent functions' small GEMMs: each conv weight as an
+        (out, in*9) matrix in patch order (kh, kw, c), the GRU's input weights split into the
+        encoder's (768, 256) and the last action's (768, 5) columns, each stored transposed, so
+        ``F.linear(x, w)`` = x @ w.t() multiplies by a contiguous matrix (MKL runs that 1.1-1.5x
+        faster on 1-9 rows than by a transposed one) and the action need not be concatenated.
+        (``F.linear``, not ``addmm``: TorchScript decomposes ``addmm`` into mm + add, which rounds
+        differently from eager mode.) Not part of the
+        state_dict and not differentiable. :class:`Policy` calls it at load; otherwise the first
+        per-agent call does. Call it again after changing the weights in place (``load_state_dict``
+        resets it)."""
         operands: list[Tensor] = []
         for weight, bias in ((self.obs_encoder[0].weight, self.obs_encoder[0].bias),
                              (self.obs_encoder[2].weight, self.obs_encoder[2].bias),
@@ -162,27 +167,29 @@ class DCCPolicy(DCCNet):
                              (self.obs_encoder[6].weight, self.obs_encoder[6].bias)):
             if bias is None:
                 raise ValueError("the observation encoder's convolutions must have biases")
-            # patch order (kh, kw, c); F.linear(x, w) computes x @ w.t(): w = the contiguous
-            # transpose, seen transposed
-            operands.append(weight.detach().permute(0, 2, 3, 1).reshape(weight.shape[0], -1).t().contiguous().t())
+            operands.append(weight.detach().permute(2, 3, 1, 0).reshape(-1, weight.shape[0]).contiguous().t())
             operands.append(bias.detach())
         gru = self.recurrent
-        operands += [gru.weight_ih.detach().t().contiguous().t(), gru.weight_hh.detach().t().contiguous().t()]
+        size = self.hidden_size
+        weight_ih = gru.weight_ih.detach()
+        operands += [weight_ih[:, :size].t().contiguous().t(), gru.weight_hh.detach().t().contiguous().t(),
+                     weight_ih[:, size:].t().contiguous().t()]
         self.per_agent_weights = operands
 
     def _embed(self, flat_obs: Tensor, last_act: Tensor, hidden: Tensor) -> Tensor:
         """flat_obs (b,486), last_act (1,5), hidden (1,256) -> e (b,256): ``recurrent(encode(obs,
-        last_act), hidden)`` for b observations of one agent. The GRU cell's arithmetic, op for op as
-        ``torch.gru_cell`` (bit-identical for b = 1), with the hidden-state gates computed once."""
-        b = flat_obs.shape[0]
-        x = torch.cat([self._encode_few(flat_obs), last_act.expand(b, last_act.shape[1])], 1)
+        last_act), hidden)`` for b observations of one agent: the GRU cell's arithmetic (gates r, z,
+        n as ``torch.gru_cell``), the hidden-state and last-action gates computed once for all b."""
+        if self.per_agent_weights[0].numel() == 0:
+            self.prepare_per_agent()
         w = self.per_agent_weights
         size = self.hidden_size
-        gates_x = F.linear(x, w[8], self.recurrent.bias_ih)
+        action_gates = F.linear(last_act, w[10], self.recurrent.bias_ih)
+        gates_x = F.linear(self._encode_few(flat_obs), w[8], action_gates)
         gates_h = F.linear(hidden, w[9], self.recurrent.bias_hh)
         reset_update = torch.sigmoid_(gates_x[:, :2 * size] + gates_h[:, :2 * size])
-        new = torch.tanh_(gates_x[:, 2 * size:] + gates_h[:, 2 * size:] * reset_update[:, :size])
-        return (hidden - new) * reset_update[:, size:] + new
+        new = torch.tanh_(torch.addcmul(gates_x[:, 2 * size:], gates_h[:, 2 * size:], reset_update[:, :size]))
+        return torch.lerp(new, hidden, reset_update[:, size:])
 
     def _encode_few(self, flat_obs: Tensor) -> Tensor:
         """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
@@ -195,14 +202,10 @@ class DCCPolicy(DCCNet):
         to match by :meth:`prepare_per_agent`. Same values as the batched encoder up to float
         rounding (another summation order).
         """
-        if self.per_agent_weights[0].numel() == 0:
-            self.prepare_per_agent()
         w = self.per_agent_weights
         b = flat_obs.shape[0]
-        if b == 1:
-            patches = flat_obs.view(-1).index_select(0, self.obs_patches)
-        else:
-            patches = flat_obs.index_select(1, self.obs_patches)
+        patches = flat_obs.view(-1).index_select(0, self.obs_patches) if b == 1 else \
+            flat_obs.index_select(1, self.obs_patches)
         x = F.leaky_relu_(F.linear(patches.view(b * 49, 54), w[0], w[1]), self.leaky_slope)
         x = F.leaky_relu_(F.linear(_patches(x, b, 7, 64), w[2], w[3]), self.leaky_slope)
         x = F.leaky_relu_(F.linear(_patches(x, b, 5, 128), w[4], w[5]), self.leaky_slope)
@@ -253,7 +256,7 @@ def _patches(x: Tensor, b: int, size: int, channels: int) -> Tensor:
 
 
 def _unprepared() -> list[Tensor]:
-    return [torch.empty(0) for _ in range(10)]  # non-empty, so TorchScript infers List[Tensor]
+    return [torch.empty(0) for _ in range(11)]  # non-empty, so TorchScript infers List[Tensor]
 
 
 def _observation_patches() -> Tensor:
