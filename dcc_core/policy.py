@@ -137,7 +137,7 @@ class DCCPolicy(DCCNet):
                 base = torch.arange(1, num_nbrs + 1) * flat_obs.shape[1] + self.fov_radius * (self.fov_size + 1)
             copies.view(-1).index_fill_(0, torch.mv(offsets, self.cell_stride) + base, 0.0)
             h = self._embed(copies, last_act, hidden)
-            temporary = self.q_values(h).argmax(1)
+            temporary = self._q_per_agent(h).argmax(1)
             return h[0], temporary[1:] != temporary[0]
         e = self._embed(flat_obs, last_act, hidden)[0]
         request_mask = torch.zeros(num_nbrs, dtype=torch.bool, device=obs.device)
@@ -174,6 +174,10 @@ class DCCPolicy(DCCNet):
         weight_ih = gru.weight_ih.detach()
         operands += [weight_ih[:, :size].t().contiguous().t(), gru.weight_hh.detach().t().contiguous().t(),
                      weight_ih[:, size:].t().contiguous().t()]
+        # The dueling head is linear: state + adv - mean(adv) is one (5, 256) map.
+        adv_w, adv_b = self.adv.weight.detach(), self.adv.bias.detach()
+        operands += [adv_w - adv_w.mean(0, keepdim=True) + self.state.weight.detach(),
+                     adv_b - adv_b.mean() + self.state.bias.detach()]
         self.per_agent_weights = operands
 
     def _embed(self, flat_obs: Tensor, last_act: Tensor, hidden: Tensor) -> Tensor:
@@ -190,6 +194,12 @@ class DCCPolicy(DCCNet):
         reset_update = torch.sigmoid_(gates_x[:, :2 * size] + gates_h[:, :2 * size])
         new = torch.tanh_(torch.addcmul(gates_x[:, 2 * size:], gates_h[:, 2 * size:], reset_update[:, :size]))
         return torch.lerp(new, hidden, reset_update[:, size:])
+
+    def _q_per_agent(self, h: Tensor) -> Tensor:
+        """``q_values`` as the one linear map it is (laid out by :meth:`prepare_per_agent`)."""
+        if self.per_agent_weights[0].numel() == 0:
+            self.prepare_per_agent()
+        return F.linear(h, self.per_agent_weights[11], self.per_agent_weights[12])
 
     def _encode_few(self, flat_obs: Tensor) -> Tensor:
         """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
@@ -228,7 +238,7 @@ class DCCPolicy(DCCNet):
         e2 = e1_self
         if reply_msgs.shape[0] > 0:
             e2 = self._attend_one(1, e1_self, reply_msgs, reply_offsets)
-        q = self.q_values(e2.unsqueeze(0))[0]
+        q = self._q_per_agent(e2.unsqueeze(0))[0]
         return int(q.argmax()), q, e2
 
     def _attend_one(self, round_index: int, receiver: Tensor, msgs: Tensor, offsets: Tensor) -> Tensor:
@@ -256,7 +266,7 @@ def _patches(x: Tensor, b: int, size: int, channels: int) -> Tensor:
 
 
 def _unprepared() -> list[Tensor]:
-    return [torch.empty(0) for _ in range(11)]  # non-empty, so TorchScript infers List[Tensor]
+    return [torch.empty(0) for _ in range(13)]  # non-empty, so TorchScript infers List[Tensor]
 
 
 def _observation_patches() -> Tensor:

@@ -6,10 +6,12 @@ One place for each: every node names topics and chooses QoS through this module.
 from __future__ import annotations
 
 import array
+import cProfile
 import hmac
 import os
 import struct
 import sys
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -286,14 +288,28 @@ def make_executor(kind: str) -> Executor:
     raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
 
 
+# Set to a folder, every dcc_ros process writes a cProfile of its spin there (`python -m pstats FILE`).
+PROFILE_ENV = "DCC_PROFILE_DIR"
+
+
 def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True, period_s: float = 0.1) -> None:
     """Spin until shutdown (Ctrl-C, SIGTERM) or until `keep_going()` is false.
 
     A loop of bounded `spin_once` calls rather than `spin()`: the EventsExecutor's `spin()` of rclpy 7.1 does not
     return after a shutdown from a signal handler (it busy-loops), `spin_once` does.
     """
-    while rclpy.ok() and keep_going():
-        executor.spin_once(timeout_sec=period_s)
+    profile_dir = os.environ.get(PROFILE_ENV, "")
+    profiler = cProfile.Profile(time.thread_time) if profile_dir else None  # CPU time of this thread
+    if profiler is not None:
+        profiler.enable()
+    try:
+        while rclpy.ok() and keep_going():
+            executor.spin_once(timeout_sec=period_s)
+    finally:
+        if profiler is not None:
+            profiler.disable()
+            os.makedirs(profile_dir, exist_ok=True)
+            profiler.dump_stats(os.path.join(profile_dir, f"{os.path.basename(sys.argv[0])}_{os.getpid()}.prof"))
 
 
 def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = None,
