@@ -1,7 +1,8 @@
 """`dcc_agent`: one DCC agent as an rclpy node holding a TorchScript policy.
 
 Per step t, driven by the messages that arrive (no fixed sleeps):
-  1. Observation(t) from the simulator -> `propose`: message e_i and the scope C_i.
+  1. Observation(t) from the simulator (it also names the agents declared lost: nobody waits for them)
+     -> `propose`: message e_i and the scope C_i.
   2. Round 1: one Request to every FOV neighbour j (FOV is symmetric, so j expects exactly one Request from
      each of its own FOV neighbours): with e_i if j is in C_i, else an empty decline notice.
   3. When every FOV neighbour has been heard (or the bounded wait ran out): `answer` the requests with
@@ -22,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import rclpy
 import torch
-from dcc_msgs.msg import Action, EpisodeStatus, Observation, Reply, Request
+from dcc_msgs.msg import Action, Observation, Reply, Request
 from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -38,7 +39,6 @@ from .common import (
     LATCHED_QOS,
     LATCHED_READER_QOS,
     MESSAGE_SIZE,
-    STATUS_TOPIC,
     WRITER_QOS,
     AgentObservation,
     DropCounter,
@@ -120,7 +120,7 @@ class AgentNode(Node):
 
         self.drops = DropCounter(self.get_logger())
         self.key = swarm_key()
-        self.lost_peers: set[int] = set()
+        self.lost_peers: frozenset[int] = frozenset()
         self.drop_rate, self.delay_s = config.inject_drop_rate, config.inject_delay_s
         if not 0.0 <= self.drop_rate < 1.0 or self.delay_s < 0.0:
             raise ValueError("inject_drop_rate must be in [0, 1) and inject_delay_s >= 0")
@@ -145,7 +145,6 @@ class AgentNode(Node):
                                  inbox_qos(self.best_effort))
         self.create_subscription(Reply, reply_topic(agent_id), lambda m: self.inject(m, self.on_reply),
                                  inbox_qos(self.best_effort))
-        self.create_subscription(EpisodeStatus, STATUS_TOPIC, self.on_status, LATCHED_QOS)
         self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
         self.inbox_readers = config.inbox_readers
         self.ready_timer = self.create_timer(0.2, self.check_ready)
@@ -183,13 +182,6 @@ class AgentNode(Node):
             timer = self.create_timer(self.delay_s, deliver)
             return
         handler(msg)
-
-    def on_status(self, msg: EpisodeStatus) -> None:
-        """Lost peers (declared by the simulator) are not waited for."""
-        if msg.episode_id == self.episode_id:
-            self.lost_peers = set(msg.lost_ids)
-            if self.work is not None and not self.work.done and self.lost_peers & set(self.work.neighbours):
-                self._advance()
 
     def check_ready(self) -> None:
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
@@ -229,6 +221,7 @@ class AgentNode(Node):
             return
         key = (obs.episode_id, obs.step)
         started = time.monotonic()
+        self.lost_peers = obs.lost_ids  # declared by the simulator: not waited for this step
         last_act = torch.zeros(NUM_ACTIONS)
         if obs.previous_action >= 0:
             last_act[obs.previous_action] = 1.0

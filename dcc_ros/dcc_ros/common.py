@@ -135,11 +135,12 @@ class AgentObservation:
     previous_action: int
     neighbor_ids: np.ndarray  # (k,) int64, ascending
     neighbor_offsets: np.ndarray  # (k, 2) int64, neighbour - self
+    lost_ids: frozenset[int] = frozenset()  # agents declared lost: not waited for
 
 
 def encode_observation(episode_id: int, step: int, agent_id: int, fov: np.ndarray, cell: np.ndarray,
                        goal: np.ndarray, previous_action: int, neighbor_ids: np.ndarray,
-                       neighbor_offsets: np.ndarray) -> Observation:
+                       neighbor_offsets: np.ndarray, lost_ids: list[int] | tuple[int, ...] = ()) -> Observation:
     msg = Observation()
     msg.episode_id, msg.step, msg.agent_id = int(episode_id), int(step), int(agent_id)
     msg.fov = array.array("B", np.ascontiguousarray(fov, dtype=np.uint8).tobytes())
@@ -150,6 +151,7 @@ def encode_observation(episode_id: int, step: int, agent_id: int, fov: np.ndarra
     off = np.asarray(neighbor_offsets, dtype=np.int8).reshape(-1, 2)
     msg.neighbor_dx = array.array("b", off[:, 0].tobytes())
     msg.neighbor_dy = array.array("b", off[:, 1].tobytes())
+    msg.lost_ids = array.array("H", sorted(int(i) for i in lost_ids))
     return msg
 
 
@@ -175,7 +177,8 @@ def decode_observation(msg: Observation) -> AgentObservation:
         episode_id=msg.episode_id, step=msg.step, agent_id=msg.agent_id,
         fov=fov.reshape(OBS_SHAPE).astype(np.float32), cell=(msg.cell_x, msg.cell_y),
         goal=(msg.goal_x, msg.goal_y), previous_action=msg.previous_action,
-        neighbor_ids=ids, neighbor_offsets=np.stack([dx, dy], axis=1) if len(ids) else np.zeros((0, 2), np.int64))
+        neighbor_ids=ids, neighbor_offsets=np.stack([dx, dy], axis=1) if len(ids) else np.zeros((0, 2), np.int64),
+        lost_ids=frozenset(msg.lost_ids))
 
 
 class DropCounter:
@@ -248,7 +251,8 @@ def _fields(kind: str, msg) -> bytes:  # noqa: ANN001 - any of the four protocol
                        msg.goal_y, msg.previous_action)
     return (b"O" + head + bytes(msg.fov) + np.asarray(msg.neighbor_ids, dtype=np.uint16).tobytes()
             + np.asarray(msg.neighbor_dx, dtype=np.int8).tobytes()
-            + np.asarray(msg.neighbor_dy, dtype=np.int8).tobytes())
+            + np.asarray(msg.neighbor_dy, dtype=np.int8).tobytes()
+            + b"L" + np.asarray(msg.lost_ids, dtype=np.uint16).tobytes())
 
 
 def sign(key: bytes | None, kind: str, msg) -> None:  # noqa: ANN001

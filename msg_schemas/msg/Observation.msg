@@ -26,5 +26,9 @@ uint16[] neighbor_ids
 int8[] neighbor_dx
 int8[] neighbor_dy
 
+# Agents the simulator has declared lost (no action for several steps): nobody waits for their messages.
+# Carried here, not only in /dcc/status, so an agent needs one message per step to start it.
+uint16[] lost_ids
+
 # HMAC-SHA256 (first 16 bytes) of the fields above under the swarm key; empty when authentication is off.
 uint8[] mac

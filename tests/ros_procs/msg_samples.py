@@ -28,6 +28,7 @@ def sample(name: str) -> object:
         msg.neighbor_ids = [2, 9, 40]
         msg.neighbor_dx = [-4, 0, 3]
         msg.neighbor_dy = [1, -2, 4]
+        msg.lost_ids = [6, 63]
     elif name in ("Request", "Reply"):
         msg.sender_id, msg.receiver_id = 5, 61
         msg.dx, msg.dy = -3, 4
