@@ -134,6 +134,11 @@ class FinetuneConfig:
     # TD errors do not wash through the encoder and the communication layers.
     heads_only_updates: int = 300
     frontier_prob: float = 0.25
+    # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
+    # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the
+    # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).
+    imitation_weight: float = 0.0
+    imitation_temperature: float = 0.1
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=16384, burn_in=8))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 

@@ -52,11 +52,14 @@ class FinetuneTrainer:
         self.learner = QLearner(net, c.gamma, c.replay.n_step, c.lr, c.lr_milestones, c.lr_gamma, c.grad_clip,
                                 c.target_update_interval, c.learn_agent0_only)
         self.learner.heads_only_updates = c.heads_only_updates
+        self.learner.imitation_weight = c.imitation_weight
+        self.learner.imitation_temperature = c.imitation_temperature
         r = c.replay
         self.replay = PrioritizedSequenceReplay(r.capacity, r.chunk_len, r.burn_in, r.n_step, r.max_agents,
                                                 r.hidden_size, r.alpha, r.beta, r.priority_eps, seed=c.seed)
         self.curriculum = Curriculum(c.curriculum)
         self.collector = Collector(CollectorConfig(c.num_envs, r.chunk_len, r.burn_in, r.n_step, c.comm_mode,
+                                                   label_with_expert=c.imitation_weight > 0,
                                                    frontier_prob=c.frontier_prob),
                                    self.curriculum, self.rng)
         self.epsilons = epsilon_ladder(c.epsilon_base, c.epsilon_alpha, c.num_envs)
@@ -145,7 +148,8 @@ def run(config: FinetuneConfig, run_dir: Path, resume: Path | None = None,
             succ = float(np.mean([s for s, _ in trainer.recent])) if trainer.recent else float("nan")
             steps = float(np.mean([t for _, t in trainer.recent])) if trainer.recent else float("nan")
             logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps, "buffer/size": len(trainer.replay)})
-            logger.progress(u, f"loss {np.mean(losses):.4f} td {metrics['td_abs']:.3f} episodes "
+            logger.progress(u, f"loss {np.mean(losses):.4f} td {metrics['td_abs']:.3f} "
+                               f"imitation {metrics['imitation_loss']:.3f} episodes "
                                f"{trainer.episodes} success {succ:.2f} steps {steps:.0f} buffer {len(trainer.replay)} "
                                f"env_steps {trainer.env_steps} curriculum: {frontier(trainer.curriculum)}")
             losses.clear()

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from dcc_core.model import DCCNet
 from dcc_core.train.common import TensorBatch, to_tensors, unroll
@@ -36,9 +37,15 @@ class QLearner:
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(lr_milestones), lr_gamma)
         self.updates = 0
         self.heads_only_updates = 0  # the first this-many updates train only the adv/state heads
+        self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
+        self.imitation_temperature = 0.1
 
     def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """TD errors (B, W, n) and the mask of learned (step, agent) entries."""
+        td, mask, _ = self._td_and_q(tb)
+        return td, mask
+
+    def _td_and_q(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         q = unroll(self.net, tb)
         with torch.no_grad():
             next_value = unroll(self.target, tb).max(-1).values
@@ -47,16 +54,22 @@ class QLearner:
         mask = tb.learn[:, :, None] & tb.agent_mask[:, None, :]
         if self.learn_agent0_only:
             mask = mask & (torch.arange(mask.shape[2], device=mask.device) == 0)
-        return target - q_taken, mask
+        return target - q_taken, mask, q
 
     def update(self, batch: SequenceBatch) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
         """One gradient step; returns metrics and (priority slots, |TD|) for the replay."""
         self.net.train()
         tb = to_tensors(batch, self.device)
-        td, mask = self.td_errors(tb)
+        td, mask, q = self._td_and_q(tb)
         maskf = mask.to(td.dtype)
         weights = tb.weights[:, None, None]
-        loss = (weights * td.pow(2) * maskf).sum() / maskf.sum().clamp(min=1.0)
+        td_loss = (weights * td.pow(2) * maskf).sum() / maskf.sum().clamp(min=1.0)
+        loss = td_loss
+        imitation = torch.zeros(())
+        labelled = mask & (tb.labels >= 0)
+        if self.imitation_weight > 0 and bool(labelled.any()):
+            imitation = F.cross_entropy(q[labelled] / self.imitation_temperature, tb.labels[labelled])
+            loss = td_loss + self.imitation_weight * imitation
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.updates < self.heads_only_updates:
@@ -72,7 +85,8 @@ class QLearner:
         learn_len = batch.index.shape[1]
         window = slice(batch.burn_in, batch.burn_in + learn_len)
         td_abs = (td.detach().abs() * maskf).amax(-1)[:, window].cpu().numpy()
-        metrics = {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
+        metrics = {"loss": float(loss.detach()), "td_loss": float(td_loss.detach()),
+                   "imitation_loss": float(imitation.detach()), "grad_norm": float(grad_norm),
                    "td_abs": float(td_abs[batch.index >= 0].mean()) if (batch.index >= 0).any() else 0.0,
                    "lr": self.optimizer.param_groups[0]["lr"]}
         return metrics, batch.index, td_abs
