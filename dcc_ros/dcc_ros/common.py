@@ -313,7 +313,11 @@ def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True
         if profiler is not None:
             profiler.disable()
             os.makedirs(profile_dir, exist_ok=True)
-            profiler.dump_stats(os.path.join(profile_dir, f"{os.path.basename(sys.argv[0])}_{os.getpid()}.prof"))
+            stem = os.path.join(profile_dir, f"{os.path.basename(sys.argv[0])}_{os.getpid()}")
+            part = 0
+            while os.path.exists(f"{stem}_{part}.prof"):  # a process may spin more than once
+                part += 1
+            profiler.dump_stats(f"{stem}_{part}.prof")
 
 
 def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = None,
