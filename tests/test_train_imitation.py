@@ -153,3 +153,20 @@ def test_weight_average_and_lr_decay_follow_their_formulas_and_resume(tmp_path):
     assert math.isclose(resumed.current_lr(), 1e-4)  # same schedule: the decay is not restarted
     averaged = net_from_checkpoint(tmp_path / "ckpt.pt", weights="ema")
     assert torch.equal(averaged.state_dict()[key], trainer.ema[key])
+
+
+def test_average_of_checkpoints_is_the_mean_of_their_weights(tmp_path):
+    from dcc_core.train.cli import main
+    from dcc_core.train.export import net_from_checkpoint
+
+    trainer = ImitationTrainer(_tiny_config())
+    trainer.save(tmp_path / "a.pt")
+    trainer.collect(24)
+    trainer.update()
+    trainer.save(tmp_path / "b.pt")
+    assert main(["average", str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "avg.pt")]) == 0
+    a, b = (torch.load(tmp_path / f, weights_only=False)["model"] for f in ("a.pt", "b.pt"))
+    averaged = net_from_checkpoint(tmp_path / "avg.pt").state_dict()
+    assert not torch.equal(a["adv.weight"], b["adv.weight"])
+    assert all(torch.allclose(averaged[k], (a[k] + b[k]) / 2) for k in a)
+    assert main(["average", str(tmp_path / "a.pt"), "--out", str(tmp_path / "x.pt")]) == 2  # one is not an average

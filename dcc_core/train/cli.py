@@ -1,4 +1,4 @@
-"""``dcc-train``: imitation, fine-tuning, Ape-X, export of the shipped policy and checkpoint compaction.
+"""``dcc-train``: imitation, fine-tuning, Ape-X, export of the shipped policy, checkpoint compaction and averaging.
 
 Every hyper-parameter of the chosen algorithm's dataclass is a flag (``--batch-size 64``; nested ones as
 ``--replay-capacity 4096``, ``--curriculum-window 20``); on ``--resume`` the checkpoint's config is used and
@@ -96,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)
     p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
+    p = sub.add_parser("average", help="uniform average of several checkpoints' weights (compact checkpoint)")
+    p.add_argument("checkpoints", type=Path, nargs="+")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
     return parser
 
 
@@ -137,6 +141,12 @@ def _run(args: argparse.Namespace) -> int:
             r = evaluate_net(net, cases, args.comm_mode)
             print(f"{path.name}: cases {r['cases']} success {r['success']:.3f} avg_steps {r['avg_steps']:.1f} "
                   f"avg_comm {r['avg_comm']:.1f} ({args.comm_mode})", flush=True)
+        return 0
+    if args.command == "average":
+        from dcc_core.train.export import average_checkpoints
+
+        size = average_checkpoints(args.checkpoints, args.out, args.weights)
+        print(f"wrote {args.out} ({size / 1e6:.1f} MB, the mean of {len(args.checkpoints)} checkpoints)")
         return 0
     if args.command == "compact":
         from dcc_core.train.export import compact_checkpoint

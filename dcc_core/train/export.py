@@ -54,3 +54,24 @@ def compact_checkpoint(checkpoint: Path | str, out: Path | str, weights: str = "
 def load_weights_into(net: torch.nn.Module, checkpoint: Path | str) -> torch.nn.Module:
     net.load_state_dict(load_checkpoint(checkpoint)["model"])
     return net
+
+
+def average_checkpoints(checkpoints: list[Path | str], out: Path | str, weights: str = "model") -> int:
+    """Uniform average of several checkpoints' weights (a "model soup" of one run's snapshots), written as a
+    compact checkpoint that keeps the last one's config, curriculum and counters; returns its size."""
+    if len(checkpoints) < 2:
+        raise ValueError("average needs at least two checkpoints")
+    states = [load_checkpoint(path) for path in checkpoints]
+    models = [weights_of(state, weights) for state in states]
+    keys = set(models[0])
+    for path, model in zip(checkpoints, models, strict=True):
+        if set(model) != keys:
+            raise ValueError(f"{path} does not hold the same weights as {checkpoints[0]}")
+    last = states[-1]
+    averaged = {k: last[k] for k in COMPACT_KEYS if k in last}
+    averaged["model"] = {k: torch.stack([m[k].float() for m in models]).mean(0) for k in models[0]}
+    averaged["compact"] = True
+    averaged["averaged_from"] = [str(p) for p in checkpoints]
+    out = Path(out)
+    save_atomic(averaged, out)
+    return out.stat().st_size
