@@ -64,3 +64,18 @@ def test_imitation_anchor_adds_the_expert_cross_entropy_to_the_td_loss():
     plain = FinetuneTrainer(_tiny_config())
     plain.collect(10)
     assert not plain.collector.config.label_with_expert  # no anchor, no labelling cost
+
+
+def test_finetune_keeps_a_weight_average_that_resumes(tmp_path):
+    config = _tiny_config()
+    config.ema_decay = 0.9
+    trainer = FinetuneTrainer(config)
+    trainer.collect(40)
+    trainer.update()
+    trainer.update()
+    key = "adv.weight"
+    assert not torch.equal(trainer.ema.weights[key], trainer.net.state_dict()[key])
+    torch.save(trainer.state_dict(), tmp_path / "ckpt.pt")
+    resumed = FinetuneTrainer(config)
+    resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
+    assert torch.equal(resumed.ema.weights[key], trainer.ema.weights[key])

@@ -140,8 +140,8 @@ def test_weight_average_and_lr_decay_follow_their_formulas_and_resume(tmp_path):
     key = "adv.weight"
     after_one = trainer.net.state_dict()[key]
     # One update with decay 0.5: the average sits half-way between the initial and the trained weights.
-    assert torch.allclose(trainer.ema[key], 0.5 * (start[key] + after_one), atol=1e-7)
-    assert not torch.equal(trainer.ema[key], after_one)
+    assert torch.allclose(trainer.ema.weights[key], 0.5 * (start[key] + after_one), atol=1e-7)
+    assert not torch.equal(trainer.ema.weights[key], after_one)
     assert math.isclose(trainer.current_lr(), 1e-4 + 0.5 * 9e-4 * (1 + math.cos(math.pi / 4)))
     for _ in range(5):
         trainer.update()
@@ -149,10 +149,10 @@ def test_weight_average_and_lr_decay_follow_their_formulas_and_resume(tmp_path):
     trainer.save(tmp_path / "ckpt.pt")
     resumed = ImitationTrainer(config)
     resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
-    assert torch.equal(resumed.ema[key], trainer.ema[key])
+    assert torch.equal(resumed.ema.weights[key], trainer.ema.weights[key])
     assert math.isclose(resumed.current_lr(), 1e-4)  # same schedule: the decay is not restarted
     averaged = net_from_checkpoint(tmp_path / "ckpt.pt", weights="ema")
-    assert torch.equal(averaged.state_dict()[key], trainer.ema[key])
+    assert torch.equal(averaged.state_dict()[key], trainer.ema.weights[key])
 
 
 def test_average_of_checkpoints_is_the_mean_of_their_weights(tmp_path):

@@ -305,3 +305,26 @@ def frontier(curriculum: Curriculum) -> str:
     max_agents = max(a for a, _ in curriculum.settings)
     max_size = max(s for _, s in curriculum.settings)
     return f"{len(curriculum.settings)} settings, max agents {max_agents}, max size {max_size}"
+
+
+class WeightAverage:
+    """Exponential moving average of a network's weights (``decay`` per update), kept beside the trained
+    ones and saved as the checkpoint's ``ema_model``: greedy rollouts of nearby checkpoints swing by ~20
+    points of success, an average over the last few hundred updates is steadier than any one of them."""
+
+    def __init__(self, net: torch.nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.weights = {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, net: torch.nn.Module) -> None:
+        for k, v in net.state_dict().items():
+            self.weights[k].lerp_(v, 1.0 - self.decay)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {k: v.clone() for k, v in self.weights.items()}
+
+    def load(self, state: dict[str, Any]) -> None:
+        """From a checkpoint: its average if it has one, else its trained weights (the average starts there)."""
+        source = state.get("ema_model", state["model"])
+        self.weights = {k: v.detach().clone().float() for k, v in source.items()}

@@ -139,6 +139,7 @@ class FinetuneConfig:
     # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).
     imitation_weight: float = 0.0
     imitation_temperature: float = 0.1
+    ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (exported with --weights ema)
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=16384, burn_in=8))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 

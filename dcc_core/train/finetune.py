@@ -22,6 +22,7 @@ from dcc_core.train.common import (
     Collector,
     CollectorConfig,
     RunLogger,
+    WeightAverage,
     frontier,
     load_checkpoint,
     retune_curriculum,
@@ -63,6 +64,7 @@ class FinetuneTrainer:
                                                    frontier_prob=c.frontier_prob),
                                    self.curriculum, self.rng)
         self.epsilons = epsilon_ladder(c.epsilon_base, c.epsilon_alpha, c.num_envs)
+        self.ema = WeightAverage(self.net, c.ema_decay) if c.ema_decay > 0 else None
         self.env_steps = 0
         self.episodes = 0
         self.wall_s = 0.0
@@ -86,12 +88,16 @@ class FinetuneTrainer:
         batch = self.replay.sample(self.config.batch_size, self.config.learn_len)
         metrics, index, td_abs = self.learner.update(batch)
         self.replay.update_priorities(index, td_abs)
+        if self.ema is not None:
+            self.ema.update(self.net)
         return metrics
 
     def state_dict(self, with_replay: bool = False) -> dict[str, Any]:
         state = {"kind": "finetune", "config": to_dict(self.config), **self.learner.state_dict(),
                  "curriculum": self.curriculum.state_dict(), "rng": rng_state(self.rng),
                  "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": self.wall_s}}
+        if self.ema is not None:
+            state["ema_model"] = self.ema.state_dict()
         if with_replay:
             state["replay"] = self.replay.state_dict()
         return state
@@ -111,6 +117,8 @@ class FinetuneTrainer:
                 set_rng_state(self.rng, state["rng"])
             if "replay" in state:
                 self.replay.load_state_dict(state["replay"])
+        if self.ema is not None:
+            self.ema.load(state)
         if "curriculum" in state:
             # The fine-tuning curriculum keeps what imitation unlocked but judges it by its own window.
             self.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]),

@@ -28,6 +28,7 @@ from dcc_core.train.common import (
     Collector,
     CollectorConfig,
     RunLogger,
+    WeightAverage,
     frontier,
     load_checkpoint,
     retune_curriculum,
@@ -71,11 +72,7 @@ class ImitationTrainer:
                             frontier_prob=config.frontier_prob),
             self.curriculum, self.rng)
         self.counters = Counters()
-        # Averaged weights: DAgger's greedy rollouts swing by ~20 points of success between nearby checkpoints;
-        # an average over the last few hundred updates is steadier than any one of them.
-        self.ema: dict[str, torch.Tensor] | None = None
-        if config.ema_decay > 0:
-            self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        self.ema = WeightAverage(self.net, config.ema_decay) if config.ema_decay > 0 else None
         self.lr_start_update = 0
         self.recent: dict[str, list[float]] = {"success": [], "steps": []}
 
@@ -119,9 +116,7 @@ class ImitationTrainer:
         self.optimizer.step()
         self.counters.updates += 1
         if self.ema is not None:
-            with torch.no_grad():
-                for k, v in self.net.state_dict().items():
-                    self.ema[k].lerp_(v, 1.0 - self.config.ema_decay)
+            self.ema.update(self.net)
         return {"loss": float(loss.detach()), "accuracy": accuracy, "grad_norm": float(grad_norm)}
 
     def current_lr(self) -> float:
@@ -141,7 +136,7 @@ class ImitationTrainer:
             "lr_start_update": self.lr_start_update,
         }
         if self.ema is not None:
-            state["ema_model"] = {k: v.clone() for k, v in self.ema.items()}
+            state["ema_model"] = self.ema.state_dict()
         if with_dataset:
             state["dataset"] = self.dataset.state_dict()
         return state
@@ -162,8 +157,7 @@ class ImitationTrainer:
                             for k in ("lr", "lr_final", "lr_decay_updates"))
         self.lr_start_update = state.get("lr_start_update", 0) if same_schedule else self.counters.updates
         if self.ema is not None:
-            source = state.get("ema_model", state["model"])
-            self.ema = {k: v.detach().clone().float() for k, v in source.items()}
+            self.ema.load(state)
         if "rng" in state:
             set_rng_state(self.rng, state["rng"])
         if "dataset" in state:
