@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import warnings
 import zipfile
@@ -69,6 +70,7 @@ class DCCPolicy(DCCNet):
         # out of the state_dict, which must keep the authors' keys)
         self.obs_patches = _observation_patches()
         self.leaky_slope = float(self.obs_encoder[1].negative_slope)
+        self.layer_norm_eps = float(self.comm.request_comm.norm.eps)
         self.per_agent_weights = _unprepared()  # prepare_per_agent(); derived from the weights, no state_dict entry
         obs_size, cells = OBS_SHAPE[0] * OBS_SHAPE[1] * OBS_SHAPE[2], OBS_SHAPE[1] * OBS_SHAPE[2]
         self.copy_cells = torch.arange(1, cells) * obs_size + FOV_RADIUS * (FOV_SIZE + 1)
@@ -178,6 +180,20 @@ class DCCPolicy(DCCNet):
         adv_w, adv_b = self.adv.weight.detach(), self.adv.bias.detach()
         operands += [adv_w - adv_w.mean(0, keepdim=True) + self.state.weight.detach(),
                      adv_b - adv_b.mean() + self.state.bias.detach()]
+        # Message rounds (13-24 request, 25-36 reply): norm, key+value of the message (one map), the per-offset
+        # key+value table (position embedding included), query, head_agg, the update GRU.
+        for layer in (self.comm.request_comm, self.comm.reply_comm):
+            key_w, value_w = layer.message_key.weight.detach(), layer.message_value.weight.detach()
+            embedded = layer.position_embeddings.weight.detach().t() + layer.position_embeddings.bias.detach()
+            offset_table = torch.cat([F.linear(embedded, key_w[:, size:], layer.message_key.bias.detach()),
+                                      F.linear(embedded, value_w[:, size:], layer.message_value.bias.detach())], 1)
+            operands += [layer.norm.weight.detach(), layer.norm.bias.detach(),
+                         torch.cat([key_w[:, :size], value_w[:, :size]], 0).t().contiguous().t(),
+                         offset_table.contiguous(), layer.hidden_query.weight.detach(),
+                         layer.hidden_query.bias.detach(), layer.head_agg.weight.detach(),
+                         layer.head_agg.bias.detach(), layer.update.weight_ih.detach(),
+                         layer.update.weight_hh.detach(), layer.update.bias_ih.detach(),
+                         layer.update.bias_hh.detach()]
         self.per_agent_weights = operands
 
     def _embed(self, flat_obs: Tensor, last_act: Tensor, hidden: Tensor) -> Tensor:
@@ -242,12 +258,29 @@ class DCCPolicy(DCCNet):
         return int(q.argmax()), q, e2
 
     def _attend_one(self, round_index: int, receiver: Tensor, msgs: Tensor, offsets: Tensor) -> Tensor:
-        slots = offset_index(offsets.to(torch.long), self.fov_radius).unsqueeze(0)
-        valid = torch.ones(slots.shape, dtype=torch.bool, device=receiver.device)
-        msgs = msgs.to(receiver.dtype).unsqueeze(0)
-        if round_index == 0:
-            return self.comm.request_comm(receiver.unsqueeze(0), msgs, slots, valid)[0]
-        return self.comm.reply_comm(receiver.unsqueeze(0), msgs, slots, valid)[0]
+        """One receiver's message round (= ``CommLayer.forward`` for one row with every slot valid), with the
+        layer's key and value maps as one GEMM on the normalised messages plus a per-offset table (the
+        position embedding is linear in the one-hot offset, so its share of every key and value is a row of
+        an (81, 256) table laid out by :meth:`prepare_per_agent`)."""
+        if self.per_agent_weights[0].numel() == 0:
+            self.prepare_per_agent()
+        w = self.per_agent_weights
+        layer = 13 + 12 * round_index
+        size = self.hidden_size
+        heads = self.comm.request_comm.num_heads
+        head_dim = self.comm.request_comm.head_dim
+        r = msgs.shape[0]
+        slots = offset_index(offsets.to(torch.long), self.fov_radius)
+        normed = F.layer_norm(msgs.to(receiver.dtype), [size], w[layer], w[layer + 1], self.layer_norm_eps)
+        key_value = F.linear(normed, w[layer + 2]) + w[layer + 3].index_select(0, slots)
+        own = F.layer_norm(receiver.unsqueeze(0), [size], w[layer], w[layer + 1], self.layer_norm_eps)
+        query = F.linear(own, w[layer + 4], w[layer + 5]).view(1, heads, head_dim)
+        key = key_value[:, :heads * head_dim].view(r, heads, head_dim)
+        value = key_value[:, heads * head_dim:].view(r, heads, head_dim)
+        weights = torch.softmax((query * key).sum(-1) / math.sqrt(head_dim), dim=0)
+        aggregated = (weights.unsqueeze(-1) * value).sum(0).reshape(1, heads * head_dim)
+        return torch.gru_cell(F.linear(aggregated, w[layer + 6], w[layer + 7]), receiver.unsqueeze(0),
+                              w[layer + 8], w[layer + 9], w[layer + 10], w[layer + 11])[0]
 
     @torch.jit.export
     def step_batched(self, obs: Tensor, last_act: Tensor, positions: Tensor, hidden: Tensor,
@@ -266,7 +299,7 @@ def _patches(x: Tensor, b: int, size: int, channels: int) -> Tensor:
 
 
 def _unprepared() -> list[Tensor]:
-    return [torch.empty(0) for _ in range(13)]  # non-empty, so TorchScript infers List[Tensor]
+    return [torch.empty(0) for _ in range(37)]  # non-empty, so TorchScript infers List[Tensor]
 
 
 def _observation_patches() -> Tensor:
