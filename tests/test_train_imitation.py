@@ -170,3 +170,19 @@ def test_average_of_checkpoints_is_the_mean_of_their_weights(tmp_path):
     assert not torch.equal(a["adv.weight"], b["adv.weight"])
     assert all(torch.allclose(averaged[k], (a[k] + b[k]) / 2) for k in a)
     assert main(["average", str(tmp_path / "a.pt"), "--out", str(tmp_path / "x.pt")]) == 2  # one is not an average
+
+
+def test_compact_checkpoint_keeps_the_lr_schedule_position(tmp_path):
+    from dcc_core.train.export import compact_checkpoint
+
+    config = _tiny_config(lr=1e-3, lr_final=1e-4, lr_decay_updates=10)
+    trainer = ImitationTrainer(config)
+    trainer.collect(24)
+    for _ in range(3):
+        trainer.update()
+    trainer.lr_start_update = 1  # as if this run had resumed at update 1 with a new schedule
+    trainer.save(tmp_path / "full.pt")
+    compact_checkpoint(tmp_path / "full.pt", tmp_path / "compact.pt")
+    resumed = ImitationTrainer(config)
+    resumed.load_state_dict(torch.load(tmp_path / "compact.pt", weights_only=False))
+    assert resumed.lr_start_update == 1 and resumed.current_lr() == trainer.current_lr()

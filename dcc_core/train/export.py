@@ -12,7 +12,7 @@ from dcc_core.train.common import load_checkpoint, save_atomic
 # What a compact checkpoint keeps: fp32 weights (~7.9 MB) and the small state. The optimizer moments and
 # the target network (another 16 MB) are dropped; on resume Adam starts fresh and the target is re-synced
 # from the model (QLearner.load_state_dict), which the runs' own full checkpoints do not need.
-COMPACT_KEYS = ("kind", "config", "model", "curriculum", "counters", "updates", "rng")
+COMPACT_KEYS = ("kind", "config", "model", "curriculum", "counters", "updates", "rng", "lr_start_update")
 
 
 WEIGHTS = {"model": "model", "ema": "ema_model"}  # --weights choice -> checkpoint key
