@@ -186,3 +186,25 @@ def test_compact_checkpoint_keeps_the_lr_schedule_position(tmp_path):
     resumed = ImitationTrainer(config)
     resumed.load_state_dict(torch.load(tmp_path / "compact.pt", weights_only=False))
     assert resumed.lr_start_update == 1 and resumed.current_lr() == trainer.current_lr()
+
+
+def test_an_interrupted_run_keeps_its_work_in_the_checkpoint(tmp_path, monkeypatch):
+    import pytest
+
+    from dcc_core.train import imitation
+
+    original = imitation.ImitationTrainer.collect
+    calls = [0]
+
+    def collect_then_interrupt(self, steps):  # noqa: ANN001, ANN202
+        calls[0] += 1
+        if calls[0] == 12:
+            raise KeyboardInterrupt  # what Ctrl-C / SIGINT raises in the training loop
+        original(self, steps)
+
+    monkeypatch.setattr(imitation.ImitationTrainer, "collect", collect_then_interrupt)
+    config = _tiny_config(checkpoint_interval_s=1e9, log_interval_s=1e9)
+    with pytest.raises(KeyboardInterrupt):
+        imitation.run(config, tmp_path / "run")
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["counters"]["updates"] > 0  # no periodic checkpoint was due: the final save kept them

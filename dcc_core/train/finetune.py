@@ -140,32 +140,36 @@ def run(config: FinetuneConfig, run_dir: Path, resume: Path | None = None,
     c = config
     losses: list[float] = []
     metrics: dict[str, float] = {}
-    while trainer.learner.updates < c.total_updates:
-        if c.max_wall_s > 0 and time.monotonic() - started >= c.max_wall_s:
-            break
-        trainer.collect(c.collect_steps)
-        if len(trainer.replay) < c.learning_starts:
-            continue
-        for _ in range(c.updates_per_collect):
-            metrics = trainer.update()
-            losses.append(metrics["loss"])
+    try:
+        while trainer.learner.updates < c.total_updates:
+            if c.max_wall_s > 0 and time.monotonic() - started >= c.max_wall_s:
+                break
+            trainer.collect(c.collect_steps)
+            if len(trainer.replay) < c.learning_starts:
+                continue
+            for _ in range(c.updates_per_collect):
+                metrics = trainer.update()
+                losses.append(metrics["loss"])
+            trainer.wall_s = wall0 + time.monotonic() - started
+            u = trainer.learner.updates
+            logger.scalars(u, {f"finetune/{k}": v for k, v in metrics.items()})
+            if logger.due():
+                succ = float(np.mean([s for s, _ in trainer.recent])) if trainer.recent else float("nan")
+                steps = float(np.mean([t for _, t in trainer.recent])) if trainer.recent else float("nan")
+                logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps,
+                                   "buffer/size": len(trainer.replay)})
+                logger.progress(u, f"loss {np.mean(losses):.4f} td {metrics['td_abs']:.3f} "
+                                   f"imitation {metrics['imitation_loss']:.3f} episodes "
+                                   f"{trainer.episodes} success {succ:.2f} steps {steps:.0f} "
+                                   f"buffer {len(trainer.replay)} "
+                                   f"env_steps {trainer.env_steps} curriculum: {frontier(trainer.curriculum)}")
+                losses.clear()
+                trainer.recent.clear()
+            if time.monotonic() - last_ckpt >= c.checkpoint_interval_s:
+                save_atomic(trainer.state_dict(save_replay), run_dir / "checkpoint.pt")
+                last_ckpt = time.monotonic()
+    finally:  # also on Ctrl-C / SIGINT: the work since the last periodic checkpoint is kept
         trainer.wall_s = wall0 + time.monotonic() - started
-        u = trainer.learner.updates
-        logger.scalars(u, {f"finetune/{k}": v for k, v in metrics.items()})
-        if logger.due():
-            succ = float(np.mean([s for s, _ in trainer.recent])) if trainer.recent else float("nan")
-            steps = float(np.mean([t for _, t in trainer.recent])) if trainer.recent else float("nan")
-            logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps, "buffer/size": len(trainer.replay)})
-            logger.progress(u, f"loss {np.mean(losses):.4f} td {metrics['td_abs']:.3f} "
-                               f"imitation {metrics['imitation_loss']:.3f} episodes "
-                               f"{trainer.episodes} success {succ:.2f} steps {steps:.0f} buffer {len(trainer.replay)} "
-                               f"env_steps {trainer.env_steps} curriculum: {frontier(trainer.curriculum)}")
-            losses.clear()
-            trainer.recent.clear()
-        if time.monotonic() - last_ckpt >= c.checkpoint_interval_s:
-            save_atomic(trainer.state_dict(save_replay), run_dir / "checkpoint.pt")
-            last_ckpt = time.monotonic()
-    trainer.wall_s = wall0 + time.monotonic() - started
-    save_atomic(trainer.state_dict(save_replay), run_dir / "checkpoint.pt")
-    logger.close()
+        save_atomic(trainer.state_dict(save_replay), run_dir / "checkpoint.pt")
+        logger.close()
     return trainer

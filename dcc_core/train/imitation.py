@@ -188,34 +188,37 @@ def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None,
     def out_of_time() -> bool:
         return c.max_wall_s > 0 and time.monotonic() - started >= c.max_wall_s
 
-    while trainer.counters.updates < c.total_updates and not out_of_time():
-        trainer.collect(c.collect_steps)
-        if len(trainer.dataset) < c.learning_starts:
-            continue
-        for _ in range(c.updates_per_collect):
-            metrics = trainer.update()
-            losses.append(metrics["loss"])
+    try:
+        while trainer.counters.updates < c.total_updates and not out_of_time():
+            trainer.collect(c.collect_steps)
+            if len(trainer.dataset) < c.learning_starts:
+                continue
+            for _ in range(c.updates_per_collect):
+                metrics = trainer.update()
+                losses.append(metrics["loss"])
+            trainer.counters.wall_s = wall0 + time.monotonic() - started
+            u = trainer.counters.updates
+            logger.scalars(u, {f"imitation/{k}": v for k, v in metrics.items()}
+                           | {"imitation/beta": trainer.expert_prob()})
+            if logger.due():
+                rec = trainer.recent
+                succ = float(np.mean(rec["success"])) if rec["success"] else float("nan")
+                steps = float(np.mean(rec["steps"])) if rec["steps"] else float("nan")
+                logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps,
+                                   "buffer/size": len(trainer.dataset)})
+                logger.progress(u, f"loss {np.mean(losses):.3f} acc {metrics['accuracy']:.3f} "
+                                   f"beta {trainer.expert_prob():.2f} episodes {trainer.counters.episodes} "
+                                   f"success {succ:.2f} steps {steps:.0f} buffer {len(trainer.dataset)} "
+                                   f"env_steps {trainer.counters.env_steps} curriculum: {frontier(trainer.curriculum)}")
+                losses.clear()
+                trainer.recent = {"success": [], "steps": []}
+            if time.monotonic() - last_ckpt >= c.checkpoint_interval_s:
+                trainer.save(run_dir / "checkpoint.pt", save_dataset)
+                last_ckpt = time.monotonic()
+    finally:  # also on Ctrl-C / SIGINT: the work since the last periodic checkpoint is kept
         trainer.counters.wall_s = wall0 + time.monotonic() - started
-        u = trainer.counters.updates
-        logger.scalars(u, {f"imitation/{k}": v for k, v in metrics.items()} | {"imitation/beta": trainer.expert_prob()})
-        if logger.due():
-            rec = trainer.recent
-            succ = float(np.mean(rec["success"])) if rec["success"] else float("nan")
-            steps = float(np.mean(rec["steps"])) if rec["steps"] else float("nan")
-            logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps,
-                               "buffer/size": len(trainer.dataset)})
-            logger.progress(u, f"loss {np.mean(losses):.3f} acc {metrics['accuracy']:.3f} "
-                               f"beta {trainer.expert_prob():.2f} episodes {trainer.counters.episodes} "
-                               f"success {succ:.2f} steps {steps:.0f} buffer {len(trainer.dataset)} "
-                               f"env_steps {trainer.counters.env_steps} curriculum: {frontier(trainer.curriculum)}")
-            losses.clear()
-            trainer.recent = {"success": [], "steps": []}
-        if time.monotonic() - last_ckpt >= c.checkpoint_interval_s:
-            trainer.save(run_dir / "checkpoint.pt", save_dataset)
-            last_ckpt = time.monotonic()
-    trainer.counters.wall_s = wall0 + time.monotonic() - started
-    trainer.save(run_dir / "checkpoint.pt", save_dataset)
-    logger.close()
+        trainer.save(run_dir / "checkpoint.pt", save_dataset)
+        logger.close()
     return trainer
 
 
