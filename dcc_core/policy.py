@@ -158,10 +158,9 @@ class DCCPolicy(DCCNet):
         ``F.linear(x, w)`` = x @ w.t() multiplies by a contiguous matrix (MKL runs that 1.1-1.5x
         faster on 1-9 rows than by a transposed one) and the action need not be concatenated.
         (``F.linear``, not ``addmm``: TorchScript decomposes ``addmm`` into mm + add, which rounds
-        differently from eager mode.) Not part of the
-        state_dict and not differentiable. :class:`Policy` calls it at load; otherwise the first
-        per-agent call does. Call it again after changing the weights in place (``load_state_dict``
-        resets it)."""
+        differently from eager mode.) Not part of the state_dict and not differentiable.
+        :class:`Policy` calls it at load; otherwise the first per-agent call does. Call it again after
+        changing the weights in place (``load_state_dict`` resets it)."""
         operands: list[Tensor] = []
         for weight, bias in ((self.obs_encoder[0].weight, self.obs_encoder[0].bias),
                              (self.obs_encoder[2].weight, self.obs_encoder[2].bias),
@@ -196,13 +195,17 @@ class DCCPolicy(DCCNet):
                          layer.update.bias_hh.detach()]
         self.per_agent_weights = operands
 
+    def _prepared(self) -> list[Tensor]:
+        """The per-agent weight layout, made on first use (a file loaded without :class:`Policy`)."""
+        if self.per_agent_weights[0].numel() == 0:
+            self.prepare_per_agent()
+        return self.per_agent_weights
+
     def _embed(self, flat_obs: Tensor, last_act: Tensor, hidden: Tensor) -> Tensor:
         """flat_obs (b,486), last_act (1,5), hidden (1,256) -> e (b,256): ``recurrent(encode(obs,
         last_act), hidden)`` for b observations of one agent: the GRU cell's arithmetic (gates r, z,
         n as ``torch.gru_cell``), the hidden-state and last-action gates computed once for all b."""
-        if self.per_agent_weights[0].numel() == 0:
-            self.prepare_per_agent()
-        w = self.per_agent_weights
+        w = self._prepared()
         size = self.hidden_size
         action_gates = F.linear(last_act, w[10], self.recurrent.bias_ih)
         gates_x = F.linear(self._encode_few(flat_obs), w[8], action_gates)
@@ -213,9 +216,8 @@ class DCCPolicy(DCCNet):
 
     def _q_per_agent(self, h: Tensor) -> Tensor:
         """``q_values`` as the one linear map it is (laid out by :meth:`prepare_per_agent`)."""
-        if self.per_agent_weights[0].numel() == 0:
-            self.prepare_per_agent()
-        return F.linear(h, self.per_agent_weights[11], self.per_agent_weights[12])
+        w = self._prepared()
+        return F.linear(h, w[11], w[12])
 
     def _encode_few(self, flat_obs: Tensor) -> Tensor:
         """flat_obs (b, 486) = (b,6,9,9) flattened -> (b,256): ``encode_observations`` for the few
@@ -262,9 +264,7 @@ class DCCPolicy(DCCNet):
         layer's key and value maps as one GEMM on the normalised messages plus a per-offset table (the
         position embedding is linear in the one-hot offset, so its share of every key and value is a row of
         an (81, 256) table laid out by :meth:`prepare_per_agent`)."""
-        if self.per_agent_weights[0].numel() == 0:
-            self.prepare_per_agent()
-        w = self.per_agent_weights
+        w = self._prepared()
         layer = 13 + 12 * round_index
         size = self.hidden_size
         heads = self.comm.request_comm.num_heads

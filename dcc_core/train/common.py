@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from dcc_core.expert import PIBTLabeler
 from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
@@ -51,6 +52,14 @@ def to_tensors(batch: SequenceBatch, device: torch.device | str = "cpu") -> Tens
     kwargs = {f.name: getattr(batch, f.name) for f in dataclasses.fields(TensorBatch)}
     return TensorBatch(**{k: (torch.as_tensor(v, device=device) if isinstance(v, np.ndarray) else v)
                           for k, v in kwargs.items()})
+
+
+def imitation_loss(q: torch.Tensor, labels: torch.Tensor, learned: torch.Tensor,
+                   temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cross-entropy of Q / temperature on the expert's labels over the learned (step, agent) entries that have
+    one (label >= 0), and the mask it used; ``argmax Q`` is then the imitated action."""
+    mask = learned & (labels >= 0)
+    return F.cross_entropy(q[mask] / temperature, labels[mask]), mask
 
 
 def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:

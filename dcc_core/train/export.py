@@ -43,17 +43,18 @@ def export_checkpoint(checkpoint: Path | str, out: Path | str, comm_mode: str = 
 def compact_checkpoint(checkpoint: Path | str, out: Path | str, weights: str = "model") -> int:
     """Write the resumable compact form of a checkpoint (``weights`` become its model); returns its size."""
     state = load_checkpoint(checkpoint)
+    return _write_compact(state, weights_of(state, weights), out)
+
+
+def _write_compact(state: dict, model: dict[str, torch.Tensor], out: Path | str, **extra: object) -> int:
+    """``state``'s small resumable part with ``model`` as its weights, written atomically; returns the size."""
     compact = {k: state[k] for k in COMPACT_KEYS if k in state}
-    compact["model"] = {k: v.contiguous() for k, v in weights_of(state, weights).items()}
+    compact["model"] = {k: v.contiguous() for k, v in model.items()}
     compact["compact"] = True
+    compact.update(extra)
     out = Path(out)
     save_atomic(compact, out)
     return out.stat().st_size
-
-
-def load_weights_into(net: torch.nn.Module, checkpoint: Path | str) -> torch.nn.Module:
-    net.load_state_dict(load_checkpoint(checkpoint)["model"])
-    return net
 
 
 def average_checkpoints(checkpoints: list[Path | str], out: Path | str, weights: str = "model") -> int:
@@ -67,11 +68,5 @@ def average_checkpoints(checkpoints: list[Path | str], out: Path | str, weights:
     for path, model in zip(checkpoints, models, strict=True):
         if set(model) != keys:
             raise ValueError(f"{path} does not hold the same weights as {checkpoints[0]}")
-    last = states[-1]
-    averaged = {k: last[k] for k in COMPACT_KEYS if k in last}
-    averaged["model"] = {k: torch.stack([m[k].float() for m in models]).mean(0) for k in models[0]}
-    averaged["compact"] = True
-    averaged["averaged_from"] = [str(p) for p in checkpoints]
-    out = Path(out)
-    save_atomic(averaged, out)
-    return out.stat().st_size
+    mean = {k: torch.stack([m[k].float() for m in models]).mean(0) for k in models[0]}
+    return _write_compact(states[-1], mean, out, averaged_from=[str(p) for p in checkpoints])

@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from dcc_core.instances import Curriculum
 from dcc_core.model import DCCNet
@@ -30,6 +29,7 @@ from dcc_core.train.common import (
     RunLogger,
     WeightAverage,
     frontier,
+    imitation_loss,
     load_checkpoint,
     retune_curriculum,
     rng_state,
@@ -97,11 +97,9 @@ class ImitationTrainer:
     def loss(self, batch: SequenceBatch) -> tuple[torch.Tensor, float]:
         tb = to_tensors(batch)
         q = unroll(self.net, tb)  # (B, W, n, 5)
-        mask = tb.learn[:, :, None] & tb.agent_mask[:, None, :] & (tb.labels >= 0)
-        logits = q[mask] / self.config.temperature
-        labels = tb.labels[mask]
-        loss = F.cross_entropy(logits, labels)
-        accuracy = float((logits.argmax(-1) == labels).float().mean())
+        loss, mask = imitation_loss(q, tb.labels, tb.learn[:, :, None] & tb.agent_mask[:, None, :],
+                                    self.config.temperature)
+        accuracy = float((q[mask].argmax(-1) == tb.labels[mask]).float().mean())
         return loss, accuracy
 
     def update(self) -> dict[str, float]:

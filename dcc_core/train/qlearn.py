@@ -14,10 +14,9 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from dcc_core.model import DCCNet
-from dcc_core.train.common import TensorBatch, to_tensors, unroll
+from dcc_core.train.common import TensorBatch, imitation_loss, to_tensors, unroll
 from dcc_core.train.replay import SequenceBatch, nstep_targets
 
 
@@ -40,12 +39,8 @@ class QLearner:
         self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
         self.imitation_temperature = 0.1
 
-    def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """TD errors (B, W, n) and the mask of learned (step, agent) entries."""
-        td, mask, _ = self._td_and_q(tb)
-        return td, mask
-
-    def _td_and_q(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """TD errors (B, W, n), the mask of learned (step, agent) entries, and the online Q (B, W, n, 5)."""
         q = unroll(self.net, tb)
         with torch.no_grad():
             next_value = unroll(self.target, tb).max(-1).values
@@ -60,15 +55,14 @@ class QLearner:
         """One gradient step; returns metrics and (priority slots, |TD|) for the replay."""
         self.net.train()
         tb = to_tensors(batch, self.device)
-        td, mask, q = self._td_and_q(tb)
+        td, mask, q = self.td_errors(tb)
         maskf = mask.to(td.dtype)
         weights = tb.weights[:, None, None]
         td_loss = (weights * td.pow(2) * maskf).sum() / maskf.sum().clamp(min=1.0)
         loss = td_loss
         imitation = torch.zeros(())
-        labelled = mask & (tb.labels >= 0)
-        if self.imitation_weight > 0 and bool(labelled.any()):
-            imitation = F.cross_entropy(q[labelled] / self.imitation_temperature, tb.labels[labelled])
+        if self.imitation_weight > 0 and bool((mask & (tb.labels >= 0)).any()):
+            imitation, _ = imitation_loss(q, tb.labels, mask, self.imitation_temperature)
             loss = td_loss + self.imitation_weight * imitation
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

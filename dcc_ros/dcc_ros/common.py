@@ -13,7 +13,7 @@ import struct
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -140,7 +140,7 @@ class AgentObservation:
 
 def encode_observation(episode_id: int, step: int, agent_id: int, fov: np.ndarray, cell: np.ndarray,
                        goal: np.ndarray, previous_action: int, neighbor_ids: np.ndarray,
-                       neighbor_offsets: np.ndarray, lost_ids: list[int] | tuple[int, ...] = ()) -> Observation:
+                       neighbor_offsets: np.ndarray, lost_ids: Iterable[int] = ()) -> Observation:
     msg = Observation()
     msg.episode_id, msg.step, msg.agent_id = int(episode_id), int(step), int(agent_id)
     msg.fov = array.array("B", np.ascontiguousarray(fov, dtype=np.uint8).tobytes())

@@ -202,13 +202,12 @@ class SimNode(Node):
         w = self.world
         obs, _ = w.observe()
         neighbours = fov_neighbors(w.positions)
-        lost = sorted(self.lost)
         self.actions = {}
         self.step_started = time.monotonic()
         for i in range(self.n):
             ids, offsets = neighbours[i]
             msg = encode_observation(self.episode_id, w.t, i, obs[i], w.positions[i], w.goals[i],
-                                     int(w.last_actions[i]), ids, offsets, lost)
+                                     int(w.last_actions[i]), ids, offsets, self.lost)
             sign(self.key, "observation", msg)
             self.obs_pubs[i].publish(msg)
         self.poses_pub.publish(self._pose_array(w.positions))
