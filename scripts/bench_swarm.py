@@ -71,11 +71,11 @@ def cpu_ms_per_step(samples: list[tuple[int, dict[str, float]]]) -> dict[str, fl
 
 
 def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_process: int, executor: str,
-              shared: str, out: Path, env: dict[str, str]) -> dict:
+              shared: str, qos: str, out: Path, env: dict[str, str]) -> dict:
     cmd = [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
            "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
            "--executor", executor, "--shared-weights" if shared == "on" else "--no-shared-weights",
-           "--out", str(out), "--quiet", "--start-timeout", "300"]
+           "--out", str(out), "--quiet", "--start-timeout", "300"] + (["--best-effort"] if qos == "best-effort" else [])
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     stop, pss, cpu = threading.Event(), {}, []
@@ -135,6 +135,8 @@ def main() -> int:
                     help="rclpy executors to compare (dcc-swarm --executor)")
     ap.add_argument("--shared-weights", nargs="+", default=["on"], choices=["on", "off"],
                     help="agent processes map one copy of the weights, or not (compare both: on off)")
+    ap.add_argument("--qos", nargs="+", default=["reliable"], choices=["reliable", "best-effort"],
+                    help="QoS reliability of the protocol topics to compare (dcc-swarm --best-effort)")
     ap.add_argument("--runs", type=int, default=1, help="swarm runs per setting (the median is reported)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
     args = ap.parse_args()
@@ -148,24 +150,25 @@ def main() -> int:
         test_set = ROOT / "data" / "testsets" / f"40length_{n}agents_0.3density.pth.gz"
         for mode in args.modes:
             baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps)
-            for executor, shared in itertools.product(args.executors, args.shared_weights):
+            for executor, shared, qos in itertools.product(args.executors, args.shared_weights, args.qos):
                 runs = []
                 for _ in range(args.runs):
                     with tempfile.TemporaryDirectory() as tmp:
                         runs.append(run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
-                                              executor, shared, Path(tmp) / "swarm", env))
+                                              executor, shared, qos, Path(tmp) / "swarm", env))
                 swarm = sorted(runs, key=lambda r: r["step_ms_median"])[len(runs) // 2]
-                row = {"agents": n, "mode": mode, "executor": executor, "shared_weights": shared, **swarm,
+                row = {"agents": n, "mode": mode, "executor": executor, "shared_weights": shared, "qos": qos, **swarm,
                        "in_process_ms_per_step": round(baseline, 2),
                        "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    header = ("| N | mode | executor | shared weights | steps | step ms median | p95 | in-process ms | ratio "
+    header = ("| N | mode | executor | shared weights | QoS | steps | step ms median | p95 | in-process ms | ratio "
               "| matched after s | PSS MiB/process | requests/step | messages/step | bytes/step | timeouts "
               "| CPU ms/step: agents / sim / monitor |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for r in rows:
-        lines.append(f"| {r['agents']} | {r['mode']} | {r['executor']} | {r['shared_weights']} | {r['steps']} "
+        lines.append(f"| {r['agents']} | {r['mode']} | {r['executor']} | {r['shared_weights']} | {r['qos']} "
+                     f"| {r['steps']} "
                      f"| {r['step_ms_median']:.1f} "
                      f"| {r['step_ms_p95']:.1f} "
                      f"| {r['in_process_ms_per_step']:.1f} | {r['ratio']} | {r['matched_after_s']:.1f} "

@@ -148,9 +148,17 @@ class AgentNode(Node):
         self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
         self.inbox_readers = config.inbox_readers
         self.ready_timer = self.create_timer(0.2, self.check_ready)
-        # One timer bounds every wait; it is re-armed when a wait starts and cancelled when it ends.
-        self.wait_timer = self.create_timer(max(self.request_timeout, 1e-3), self.on_wait_timeout)
-        self.wait_timer.cancel()
+        # One periodic watchdog bounds every wait against a deadline held here: re-arming a one-shot timer
+        # twice per step woke the executor's timer thread twice per step; the watchdog wakes a few times
+        # per timeout, so a wait ends between 1 and 1.25 times its bound.
+        self.wait_deadline: float | None = None
+        self.wait_timer = self.create_timer(max(min(self.request_timeout, self.reply_timeout) / 4, 1e-3),
+                                            self.on_wait_timeout)
+        # Outgoing messages are built once and refilled: publish copies them out synchronously.
+        self.request_msgs: dict[int, Request] = {}
+        self.reply_msgs: dict[int, Reply] = {}
+        self.action_msg = Action()
+        self.one_hot = [torch.zeros(NUM_ACTIONS)] + [torch.eye(NUM_ACTIONS)[a].clone() for a in range(NUM_ACTIONS)]
 
     # --- publishers to neighbours, created when first needed ---------------------------------------
     def _publisher(self, table: dict, msg_type: type, topic_of, peer: int):  # noqa: ANN001
@@ -222,29 +230,28 @@ class AgentNode(Node):
         key = (obs.episode_id, obs.step)
         started = time.monotonic()
         self.lost_peers = obs.lost_ids  # declared by the simulator: not waited for this step
-        last_act = torch.zeros(NUM_ACTIONS)
-        if obs.previous_action >= 0:
-            last_act[obs.previous_action] = 1.0
         offsets = torch.from_numpy(obs.neighbor_offsets)
-        e, request_mask = self.policy.propose(torch.from_numpy(obs.fov), last_act, offsets, self.hidden,
-                                              self.comm_mode)
+        e, request_mask = self.policy.propose(torch.from_numpy(obs.fov), self.one_hot[obs.previous_action + 1],
+                                              offsets, self.hidden, self.comm_mode)
         ids = obs.neighbor_ids.tolist()
         scope = [j for j, r in zip(ids, request_mask.tolist(), strict=True) if r]
-        neighbours = {j: (int(o[0]), int(o[1])) for j, o in zip(ids, obs.neighbor_offsets, strict=True)}
+        neighbours = dict(zip(ids, map(tuple, obs.neighbor_offsets.tolist()), strict=True))
         self.work = StepWork(obs=obs, started=started, e=e, scope=scope, neighbours=neighbours)
-        e_vec = float_array(e.numpy())
-        empty = float_array(EMPTY)
-        for j, (dx, dy) in self.work.neighbours.items():
-            req = Request()
-            req.header.stamp = self.get_clock().now().to_msg()
-            req.episode_id, req.step = obs.episode_id, obs.step
-            req.sender_id, req.receiver_id = self.agent_id, j
-            req.requested = j in scope
-            req.dx, req.dy = dx, dy  # receiver - sender
-            req.message = e_vec if req.requested else empty
-            sign(self.key, "request", req)
-            self._publisher(self.request_pubs, Request, request_topic, j).publish(req)
-        self._arm_wait(self.request_timeout)
+        if neighbours:
+            stamp = self.get_clock().now().to_msg()
+            e_vec, empty = float_array(e.numpy()), float_array(EMPTY)
+            for j, (dx, dy) in neighbours.items():
+                req = self.request_msgs.get(j)
+                if req is None:
+                    req = self.request_msgs[j] = Request(sender_id=self.agent_id, receiver_id=j)
+                req.header.stamp = stamp
+                req.episode_id, req.step = obs.episode_id, obs.step
+                req.requested = j in scope
+                req.dx, req.dy = dx, dy  # receiver - sender
+                req.message = e_vec if req.requested else empty
+                sign(self.key, "request", req)
+                self._publisher(self.request_pubs, Request, request_topic, j).publish(req)
+        self.wait_deadline = started + self.request_timeout
         for early in self.early.pop(key, []):
             (self.on_request if isinstance(early, Request) else self.on_reply)(early)
         self.early = {k: v for k, v in self.early.items() if k[0] == key[0] and k[1] > key[1]}
@@ -353,17 +360,20 @@ class AgentNode(Node):
             requesters = sorted(work.requests)  # ascending id, as the in-process rollout orders them
             work.e1 = self.policy.answer(work.e, self._stack(work.requests, requesters),
                                          self._offsets_to(work, requesters))
-            e1_vec = float_array(work.e1.numpy())
-            for j in requesters:
-                rep = Reply()
-                rep.header.stamp = self.get_clock().now().to_msg()
-                rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
-                rep.sender_id, rep.receiver_id = self.agent_id, j
-                rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
-                rep.message = e1_vec
-                sign(self.key, "reply", rep)
-                self._publisher(self.reply_pubs, Reply, reply_topic, j).publish(rep)
-            self._arm_wait(self.reply_timeout)
+            if requesters:
+                stamp = self.get_clock().now().to_msg()
+                e1_vec = float_array(work.e1.numpy())
+                for j in requesters:
+                    rep = self.reply_msgs.get(j)
+                    if rep is None:
+                        rep = self.reply_msgs[j] = Reply(sender_id=self.agent_id, receiver_id=j)
+                    rep.header.stamp = stamp
+                    rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
+                    rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
+                    rep.message = e1_vec
+                    sign(self.key, "reply", rep)
+                    self._publisher(self.reply_pubs, Reply, reply_topic, j).publish(rep)
+            self.wait_deadline = time.monotonic() + self.reply_timeout
             timed_out = False
         missing = [j for j in work.scope if j not in work.replies and j not in work.timed_out
                    and j not in self.lost_peers]
@@ -373,11 +383,11 @@ class AgentNode(Node):
         repliers = sorted(work.replies)
         action, q, hidden_next = self.policy.decide(work.e1, self._stack(work.replies, repliers),
                                                     self._offsets_to(work, repliers))
-        self.wait_timer.cancel()
+        self.wait_deadline = None
         work.done = True
         self.hidden = hidden_next
         self.last_done_step = work.obs.step
-        out = Action()
+        out = self.action_msg
         out.header.stamp = self.get_clock().now().to_msg()
         out.episode_id, out.step, out.agent_id = work.obs.episode_id, work.obs.step, self.agent_id
         out.action = int(action)
@@ -399,14 +409,11 @@ class AgentNode(Node):
         goal.pose = msg.poses[self.agent_id]
         self.goal_pub.publish(goal)
 
-    def _arm_wait(self, seconds: float) -> None:
-        self.wait_timer.cancel()
-        self.wait_timer.timer_period_ns = int(max(seconds, 1e-3) * 1e9)
-        self.wait_timer.reset()
-
     def on_wait_timeout(self) -> None:
-        self.wait_timer.cancel()
-        if self.work is not None and not self.work.done:
+        """The watchdog: end the current bounded wait once its deadline has passed."""
+        if (self.wait_deadline is not None and time.monotonic() >= self.wait_deadline
+                and self.work is not None and not self.work.done):
+            self.wait_deadline = None
             self._advance(timed_out=True)
 
     def _markers(self, work: StepWork) -> MarkerArray:
