@@ -137,6 +137,10 @@ def main() -> int:
                     help="agent processes map one copy of the weights, or not (compare both: on off)")
     ap.add_argument("--qos", nargs="+", default=["reliable"], choices=["reliable", "best-effort"],
                     help="QoS reliability of the protocol topics to compare (dcc-swarm --best-effort)")
+    ap.add_argument("--against-tree", type=Path, default=None,
+                    help="a checkout of another revision (git worktree add DIR REV): alternate runs of its dcc_ros "
+                         "and dcc_core packages with this tree's, same settings, and report both "
+                         "(dcc_msgs: the installed one)")
     ap.add_argument("--runs", type=int, default=1, help="swarm runs per setting (the median is reported)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
     args = ap.parse_args()
@@ -151,23 +155,33 @@ def main() -> int:
         for mode in args.modes:
             baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps)
             for executor, shared, qos in itertools.product(args.executors, args.shared_weights, args.qos):
-                runs = []
-                for _ in range(args.runs):
-                    with tempfile.TemporaryDirectory() as tmp:
-                        runs.append(run_swarm(args.policy, test_set, mode, args.max_steps, args.agents_per_process,
-                                              executor, shared, qos, Path(tmp) / "swarm", env))
-                swarm = sorted(runs, key=lambda r: r["step_ms_median"])[len(runs) // 2]
-                row = {"agents": n, "mode": mode, "executor": executor, "shared_weights": shared, "qos": qos, **swarm,
-                       "in_process_ms_per_step": round(baseline, 2),
-                       "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-    header = ("| N | mode | executor | shared weights | QoS | steps | step ms median | p95 | in-process ms | ratio "
+                trees = {"this tree": env}
+                if args.against_tree is not None:
+                    other = args.against_tree.resolve()
+                    trees[str(args.against_tree)] = dict(env, PYTHONPATH=f"{other / 'dcc_ros'}:{other}")
+                runs: dict[str, list[dict]] = {tree: [] for tree in trees}
+                for k in range(args.runs):
+                    # Alternate the order, so that a drift of the machine's speed hits both trees alike.
+                    for tree in (list(trees) if k % 2 == 0 else list(trees)[::-1]):
+                        with tempfile.TemporaryDirectory() as tmp:
+                            runs[tree].append(run_swarm(args.policy, test_set, mode, args.max_steps,
+                                                        args.agents_per_process, executor, shared, qos,
+                                                        Path(tmp) / "swarm", trees[tree]))
+                for tree, tree_runs in runs.items():
+                    swarm = sorted(tree_runs, key=lambda r: r["step_ms_median"])[len(tree_runs) // 2]
+                    row = {"agents": n, "mode": mode, "executor": executor, "shared_weights": shared, "qos": qos,
+                           "tree": tree, **swarm, "in_process_ms_per_step": round(baseline, 2),
+                           "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+    header = ("| N | tree | mode | executor | shared weights | QoS | steps | step ms median | p95 | in-process ms "
+              "| ratio "
               "| matched after s | PSS MiB/process | requests/step | messages/step | bytes/step | timeouts "
               "| CPU ms/step: agents / sim / monitor |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for r in rows:
-        lines.append(f"| {r['agents']} | {r['mode']} | {r['executor']} | {r['shared_weights']} | {r['qos']} "
+        lines.append(f"| {r['agents']} | {r['tree']} | {r['mode']} | {r['executor']} | {r['shared_weights']} "
+                     f"| {r['qos']} "
                      f"| {r['steps']} "
                      f"| {r['step_ms_median']:.1f} "
                      f"| {r['step_ms_p95']:.1f} "
