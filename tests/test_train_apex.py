@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -36,9 +34,7 @@ def test_short_apex_run_on_ray(tmp_path):
         curriculum=CurriculumConfig(start_agents=1, start_size=10, max_agents=4, max_size=15, window=5))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        started = time.monotonic()
-        result = apex.run(config, tmp_path / "apex")
-        elapsed = time.monotonic() - started
+        result = apex.run(config, tmp_path / "apex")  # a hang is caught by pytest-timeout (pyproject.toml)
     finally:
         ray.shutdown()
     assert result["updates"] == 150
@@ -51,4 +47,3 @@ def test_short_apex_run_on_ray(tmp_path):
                                                      strict=True))
     assert moved
     assert state["scheduler"]["last_epoch"] == 150
-    assert elapsed < 90
