@@ -208,3 +208,34 @@ def test_an_interrupted_run_keeps_its_work_in_the_checkpoint(tmp_path, monkeypat
         imitation.run(config, tmp_path / "run")
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert state["counters"]["updates"] > 0  # no periodic checkpoint was due: the final save kept them
+
+
+def test_sigterm_stops_a_cli_run_with_its_checkpoint_saved(tmp_path):
+    """`kill PID` (and SIGINT, which a shell without job control makes a background job ignore) stops a real
+    `dcc-train imitation` process the way Ctrl-C does: exit 130, the checkpoint on disk."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).parent / "dcc-train"
+    cmd = [str(exe), "imitation", "--name", "t", "--num-envs", "4", "--seq-len", "8", "--burn-in", "2",
+           "--batch-size", "4", "--dataset-capacity", "2048", "--learning-starts", "64", "--collect-steps", "8",
+           "--num-threads", "1", "--curriculum-start-agents", "2", "--checkpoint-interval-s", "1e9",
+           "--log-interval-s", "0.2"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        for line in proc.stdout:  # progress lines: wait until updates have been made
+            match = re.search(r"updates (\d+)", line)
+            if match and int(match.group(1)) >= 5:
+                break
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    state = torch.load(tmp_path / "runs" / "t" / "checkpoint.pt", weights_only=False)
+    assert state["counters"]["updates"] >= 5

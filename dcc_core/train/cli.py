@@ -103,10 +103,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _stop(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def install_stop_signals() -> None:
+    """SIGTERM (kill, systemd, a batch scheduler) and SIGINT stop a run as Ctrl-C does: the training loop
+    saves its checkpoint on the way out. SIGINT too, because a shell without job control starts
+    background jobs (`nohup dcc-train ... &`) with SIGINT ignored."""
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # `kill -USR1 <pid>` prints every thread's stack: long background runs can be inspected in place.
     faulthandler.register(signal.SIGUSR1)
+    install_stop_signals()
     try:
         return _run(args)
     except ValueError as error:
