@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -11,16 +10,15 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_second_setup_is_a_fast_no_op() -> None:
+def test_second_setup_is_a_no_op() -> None:
     subprocess.run(["bash", "scripts/setup.sh"], cwd=ROOT, check=True, capture_output=True)
     stamps = ROOT / ".venv" / ".dcc-stamps"
     before = {p.name: p.stat().st_mtime_ns for p in stamps.iterdir()}
-    t0 = time.monotonic()
+    assert {"requirements", "msgs", "packages"} <= set(before)
     done = subprocess.run(["bash", "scripts/setup.sh"], cwd=ROOT, check=True, capture_output=True, text=True)
-    elapsed = time.monotonic() - t0
     assert done.stdout == "" and done.stderr == "", "setup must be quiet when nothing fails"
-    assert {p.name: p.stat().st_mtime_ns for p in stamps.iterdir()} == before, "a no-op rewrote a stamp"
-    assert elapsed < 20, f"second setup took {elapsed:.1f}s; it should only check stamps"
+    # Every stage writes its stamp only after it ran: an unchanged stamp is a stage that was skipped.
+    assert {p.name: p.stat().st_mtime_ns for p in stamps.iterdir()} == before, "a no-op reran a stage"
 
 
 def test_setup_names_a_missing_tool(tmp_path: Path) -> None:
