@@ -79,3 +79,21 @@ def test_finetune_keeps_a_weight_average_that_resumes(tmp_path):
     resumed = FinetuneTrainer(config)
     resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
     assert torch.equal(resumed.ema.weights[key], trainer.ema.weights[key])
+
+
+def test_run_trains_logs_and_resumes_from_its_checkpoint(tmp_path, capsys):
+    """The shared loop (``common.train_loop``) drives fine-tuning: updates only once the replay holds
+    ``learning_starts`` steps, a progress line, the checkpoint on exit, and a resume that continues it."""
+    from dcc_core.train import finetune
+
+    config = _tiny_config()
+    config.total_updates, config.updates_per_collect, config.log_interval_s = 6, 2, 0.0
+    first = finetune.run(config, tmp_path / "run")
+    assert first.updates == 6 and first.buffer_size() >= config.learning_starts
+    assert "updates 6" in capsys.readouterr().out
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["updates"] == 6 and state["counters"]["env_steps"] == first.counters.env_steps > 0
+    config.total_updates = 10
+    resumed = finetune.run(config, tmp_path / "run", resume=tmp_path / "run" / "checkpoint.pt")
+    assert resumed.updates == 10 and resumed.counters.env_steps > first.counters.env_steps
+    assert resumed.counters.wall_s > first.counters.wall_s

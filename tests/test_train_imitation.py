@@ -86,7 +86,7 @@ def test_tiny_imitation_run_loss_falls():
     for _ in range(25):
         trainer.update()
     with torch.no_grad():
-        after, accuracy = trainer.loss(fixed)
+        after, accuracy, _ = trainer.loss(fixed)
     assert float(after) < 0.7 * before
     assert accuracy > 0.5
 
@@ -97,11 +97,11 @@ def test_checkpoint_resume_gives_the_same_next_update(tmp_path):
     first.collect(24)
     for _ in range(3):
         first.update()
-    first.save(tmp_path / "ckpt.pt", with_dataset=True)
+    torch.save(first.state_dict(with_dataset=True), tmp_path / "ckpt.pt")
     first.update()
     resumed = ImitationTrainer(config)
     resumed.load_state_dict(torch.load(tmp_path / "ckpt.pt", weights_only=False))
-    assert resumed.counters.updates == 3
+    assert resumed.updates == 3
     resumed.update()
     for (name, a), b in zip(first.net.state_dict().items(), resumed.net.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
@@ -119,7 +119,7 @@ def test_compact_checkpoint_resumes_with_fresh_optimizer(tmp_path):
     assert size < 10e6
     resumed = ImitationTrainer(_tiny_config())
     resumed.load_state_dict(torch.load(tmp_path / "compact.pt", weights_only=False))
-    assert resumed.counters.updates == 1
+    assert resumed.updates == 1
     assert all(torch.equal(a, b) for a, b in zip(trainer.net.state_dict().values(),
                                                  resumed.net.state_dict().values(), strict=True))
     assert not resumed.optimizer.state  # moments were dropped: Adam restarts
@@ -219,11 +219,11 @@ def test_sigterm_stops_a_cli_run_with_its_checkpoint_saved(tmp_path):
     import sys
     from pathlib import Path
 
+    from dcc_core.train.cli import config_flags
+
     exe = Path(sys.executable).parent / "dcc-train"
-    cmd = [str(exe), "imitation", "--name", "t", "--num-envs", "4", "--seq-len", "8", "--burn-in", "2",
-           "--batch-size", "4", "--dataset-capacity", "2048", "--learning-starts", "64", "--collect-steps", "8",
-           "--num-threads", "1", "--curriculum-start-agents", "2", "--checkpoint-interval-s", "1e9",
-           "--log-interval-s", "0.2"]
+    config = _tiny_config(name="t", checkpoint_interval_s=1e9, log_interval_s=0.2)
+    cmd = [str(exe), "imitation", *config_flags(config)]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
@@ -239,3 +239,31 @@ def test_sigterm_stops_a_cli_run_with_its_checkpoint_saved(tmp_path):
     assert "interrupted" in err
     state = torch.load(tmp_path / "runs" / "t" / "checkpoint.pt", weights_only=False)
     assert state["counters"]["updates"] >= 5
+
+
+def test_config_flags_give_back_the_config():
+    from dcc_core.train.cli import _apply_overrides, build_parser, config_flags
+
+    config = _tiny_config(name="t", priority_alpha=0.5)
+    args = build_parser().parse_args(["imitation", *config_flags(config)])
+    assert _apply_overrides(ImitationConfig(), args) == config
+    assert config_flags(ImitationConfig()) == []
+
+
+def test_prioritized_dataset_samples_in_proportion_to_the_imitation_loss():
+    trainer = ImitationTrainer(_tiny_config(priority_alpha=1.0))
+    trainer.collect(24)
+    tree = trainer.dataset.tree
+    stored = tree.values(np.arange(tree.capacity))
+    assert np.allclose(stored[stored > 0], 1.0 + 1e-6)  # new chunks: the running maximum (1 at first)
+    batch = trainer.dataset.sample(4, trainer.config.seq_len)
+    trainer.dataset.sample = lambda *_: batch  # the update learns from this batch
+    with torch.no_grad():
+        _, _, expected = trainer.loss(batch)  # the priorities come from the loss before the step
+    trainer.update()
+    learned = batch.index >= 0
+    assert learned.sum() > 4 and expected[learned].std() > 0
+    np.testing.assert_allclose(tree.values(batch.index[learned]), expected[learned] + 1e-6, rtol=1e-5)
+    # Sampling follows the new priorities: a slot now holds (its loss) / (sum of all) of the mass.
+    slots, prob = trainer.dataset.sample_slots(8)
+    np.testing.assert_allclose(prob, tree.values(slots) / tree.total)

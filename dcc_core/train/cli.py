@@ -44,16 +44,31 @@ def _flag_type(default: Any) -> Any:
     return str
 
 
-def _add_config_flags(parser: argparse.ArgumentParser, cls: type, prefix: str = "") -> None:
-    instance = cls()
-    for f in dataclasses.fields(cls):
+def _add_config_flags(parser: argparse.ArgumentParser, instance: Any, prefix: str = "") -> None:
+    """One flag per field of the config ``instance`` (its values are the defaults shown)."""
+    for f in dataclasses.fields(instance):
         default = getattr(instance, f.name)
         if dataclasses.is_dataclass(default):
-            _add_config_flags(parser, type(default), prefix + f.name + ".")
+            _add_config_flags(parser, default, prefix + f.name + ".")
             continue
         flag = "--" + (prefix + f.name).replace(".", "-").replace("_", "-")
         parser.add_argument(flag, dest="cfg:" + prefix + f.name, type=_flag_type(default),
                             default=argparse.SUPPRESS, metavar=f.name.upper(), help=f"default {default!r}")
+
+
+def config_flags(config: Any, prefix: str = "", default: Any = None) -> list[str]:
+    """The flags that give ``config`` on the command line: one per field that differs from its default
+    (nested ones prefixed), so that ``dcc-train ALGORITHM *config_flags(c)`` trains with ``c``."""
+    flags: list[str] = []
+    default = type(config)() if default is None else default
+    for f in dataclasses.fields(config):
+        value, base = getattr(config, f.name), getattr(default, f.name)
+        if dataclasses.is_dataclass(value):
+            flags += config_flags(value, prefix + f.name + ".", base)
+        elif value != base:
+            text = ",".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
+            flags += ["--" + (prefix + f.name).replace(".", "-").replace("_", "-"), text]
+    return flags
 
 
 def _apply_overrides(config: Any, args: argparse.Namespace) -> Any:
@@ -79,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--init-from", type=Path, default=None, help="checkpoint whose weights start the run")
         if algorithm == "apex":
             p.add_argument("--address", default=None, help="Ray cluster address (default: local ray.init())")
-        _add_config_flags(p, _config_class(algorithm))
+        _add_config_flags(p, _config_class(algorithm)())
     p = sub.add_parser("export", help="TorchScript policy file from a training checkpoint")
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)

@@ -11,7 +11,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -298,6 +298,87 @@ class RunLogger:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+@dataclass
+class Counters:
+    """What an in-process run has done so far (saved in its checkpoints, beside the update count)."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    wall_s: float = 0.0  # training time over all sittings
+
+
+class LoopConfig(Protocol):
+    """The loop's part of ``ImitationConfig`` and ``FinetuneConfig``."""
+
+    total_updates: int
+    max_wall_s: float
+    collect_steps: int
+    learning_starts: int
+    updates_per_collect: int
+    checkpoint_interval_s: float
+    log_interval_s: float
+
+
+class LoopTrainer(Protocol):
+    """What ``train_loop`` drives: an in-process trainer (DAgger imitation, Q-learning fine-tuning)."""
+
+    tag: str  # TensorBoard prefix of the update metrics
+    counters: Counters
+    curriculum: Curriculum
+    recent: list[tuple[bool, int]]  # (success, steps) of the episodes since the last progress line
+
+    @property
+    def updates(self) -> int: ...
+    def buffer_size(self) -> int: ...
+    def collect(self, steps: int) -> None: ...
+    def update(self) -> dict[str, float]: ...
+    def progress(self, metrics: dict[str, float]) -> str: ...
+    def save(self, path: Path) -> None: ...
+
+
+def train_loop(trainer: LoopTrainer, config: LoopConfig, run_dir: Path) -> None:
+    """Collect, then ``updates_per_collect`` updates once the buffer holds ``learning_starts`` steps; log,
+    checkpoint to ``run_dir/checkpoint.pt`` every ``checkpoint_interval_s`` and on the way out (Ctrl-C,
+    SIGINT, SIGTERM included), until ``total_updates`` or ``max_wall_s`` of this sitting."""
+    c = config
+    logger = RunLogger(run_dir, c.log_interval_s, start_updates=trainer.updates)
+    started = last_ckpt = time.monotonic()
+    wall0 = trainer.counters.wall_s
+    losses: list[float] = []
+    metrics: dict[str, float] = {}
+    try:
+        while trainer.updates < c.total_updates:
+            if c.max_wall_s > 0 and time.monotonic() - started >= c.max_wall_s:
+                break
+            trainer.collect(c.collect_steps)
+            if trainer.buffer_size() < c.learning_starts:
+                continue
+            for _ in range(c.updates_per_collect):
+                metrics = trainer.update()
+                losses.append(metrics["loss"])
+            trainer.counters.wall_s = wall0 + time.monotonic() - started
+            u = trainer.updates
+            logger.scalars(u, {f"{trainer.tag}/{k}": v for k, v in metrics.items()})
+            if logger.due():
+                outcomes = np.array(trainer.recent, dtype=np.float64).reshape(-1, 2)
+                succ, steps = outcomes.mean(0) if len(outcomes) else (float("nan"), float("nan"))
+                logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps,
+                                   "buffer/size": trainer.buffer_size()})
+                logger.progress(u, f"loss {np.mean(losses):.4f} {trainer.progress(metrics)} "
+                                   f"episodes {trainer.counters.episodes} success {succ:.2f} steps {steps:.0f} "
+                                   f"buffer {trainer.buffer_size()} env_steps {trainer.counters.env_steps} "
+                                   f"curriculum: {frontier(trainer.curriculum)}")
+                losses.clear()
+                trainer.recent.clear()
+            if time.monotonic() - last_ckpt >= c.checkpoint_interval_s:
+                trainer.save(run_dir / "checkpoint.pt")
+                last_ckpt = time.monotonic()
+    finally:  # also on Ctrl-C / SIGINT / SIGTERM: the work since the last periodic checkpoint is kept
+        trainer.counters.wall_s = wall0 + time.monotonic() - started
+        trainer.save(run_dir / "checkpoint.pt")
+        logger.close()
 
 
 def retune_curriculum(curriculum: Curriculum, config: CurriculumConfig) -> Curriculum:

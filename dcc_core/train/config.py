@@ -80,6 +80,9 @@ class ImitationConfig:
     burn_in: int = 8
     batch_size: int = 12  # sequences per update
     dataset_capacity: int = 65536  # aggregated dataset, in learnable steps
+    # > 0: sample sequences in proportion to (largest cross-entropy of their first step over its agents) ** alpha,
+    # new chunks at the running maximum, as prioritized replay does with |TD|; 0 = uniform (sessions 1-4).
+    priority_alpha: float = 0.0
     lr: float = 5e-4
     lr_final: float = 0.0  # > 0: lr decays by cosine from `lr` to this over `lr_decay_updates` after resume
     lr_decay_updates: int = 0

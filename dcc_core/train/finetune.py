@@ -9,7 +9,6 @@ cores, and one process stepping all envs in one batched network call uses them b
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -21,14 +20,14 @@ from dcc_core.model import DCCNet
 from dcc_core.train.common import (
     Collector,
     CollectorConfig,
-    RunLogger,
+    Counters,
     WeightAverage,
-    frontier,
     load_checkpoint,
     retune_curriculum,
     rng_state,
     save_atomic,
     set_rng_state,
+    train_loop,
 )
 from dcc_core.train.config import FinetuneConfig, to_dict
 from dcc_core.train.qlearn import QLearner
@@ -43,7 +42,9 @@ def epsilon_ladder(base: float, alpha: float, count: int) -> np.ndarray:
 
 
 class FinetuneTrainer:
-    def __init__(self, config: FinetuneConfig) -> None:
+    tag = "finetune"
+
+    def __init__(self, config: FinetuneConfig, save_replay: bool = False) -> None:
         self.config = c = config
         torch.set_num_threads(c.num_threads)
         torch.manual_seed(c.seed)
@@ -65,14 +66,20 @@ class FinetuneTrainer:
                                    self.curriculum, self.rng)
         self.epsilons = epsilon_ladder(c.epsilon_base, c.epsilon_alpha, c.num_envs)
         self.ema = WeightAverage(self.net, c.ema_decay) if c.ema_decay > 0 else None
-        self.env_steps = 0
-        self.episodes = 0
-        self.wall_s = 0.0
+        self.counters = Counters()
         self.recent: list[tuple[bool, int]] = []
+        self.save_replay = save_replay
 
     @property
     def net(self) -> DCCNet:
         return self.learner.net
+
+    @property
+    def updates(self) -> int:
+        return self.learner.updates
+
+    def buffer_size(self) -> int:
+        return len(self.replay)
 
     def collect(self, steps: int) -> None:
         self.net.eval()
@@ -80,8 +87,8 @@ class FinetuneTrainer:
             chunks, stats = self.collector.step(self.net, epsilons=self.epsilons)
             for chunk in chunks:
                 self.replay.add(chunk)
-            self.env_steps += self.config.num_envs
-            self.episodes += len(stats)
+            self.counters.env_steps += self.config.num_envs
+            self.counters.episodes += len(stats)
             self.recent += [(s.success, s.steps) for s in stats]
 
     def update(self) -> dict[str, float]:
@@ -92,10 +99,16 @@ class FinetuneTrainer:
             self.ema.update(self.net)
         return metrics
 
+    def progress(self, metrics: dict[str, float]) -> str:
+        return f"td {metrics['td_abs']:.3f} imitation {metrics['imitation_loss']:.3f}"
+
+    def save(self, path: Path) -> None:
+        save_atomic(self.state_dict(self.save_replay), path)
+
     def state_dict(self, with_replay: bool = False) -> dict[str, Any]:
         state = {"kind": "finetune", "config": to_dict(self.config), **self.learner.state_dict(),
                  "curriculum": self.curriculum.state_dict(), "rng": rng_state(self.rng),
-                 "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": self.wall_s}}
+                 "counters": vars(self.counters).copy()}
         if self.ema is not None:
             state["ema_model"] = self.ema.state_dict()
         if with_replay:
@@ -109,10 +122,7 @@ class FinetuneTrainer:
             self.learner.sync_target()
         else:
             self.learner.load_state_dict(state)
-            counters = state.get("counters", {})
-            self.env_steps = int(counters.get("env_steps", 0))
-            self.episodes = int(counters.get("episodes", 0))
-            self.wall_s = float(counters.get("wall_s", 0.0))
+            self.counters = Counters(**state.get("counters", {}))
             if "rng" in state:
                 set_rng_state(self.rng, state["rng"])
             if "replay" in state:
@@ -129,47 +139,11 @@ class FinetuneTrainer:
 
 def run(config: FinetuneConfig, run_dir: Path, resume: Path | None = None,
         save_replay: bool = False) -> FinetuneTrainer:
-    run_dir = Path(run_dir)
-    trainer = FinetuneTrainer(config)
+    """Train (``common.train_loop``), checkpointing to ``run_dir/checkpoint.pt``; resumable."""
+    trainer = FinetuneTrainer(config, save_replay)
     if resume is not None:
         trainer.load_state_dict(load_checkpoint(resume))
     elif config.init_from:
         trainer.load_state_dict(load_checkpoint(config.init_from), weights_only=True)
-    logger = RunLogger(run_dir, config.log_interval_s, start_updates=trainer.learner.updates)
-    started, wall0, last_ckpt = time.monotonic(), trainer.wall_s, time.monotonic()
-    c = config
-    losses: list[float] = []
-    metrics: dict[str, float] = {}
-    try:
-        while trainer.learner.updates < c.total_updates:
-            if c.max_wall_s > 0 and time.monotonic() - started >= c.max_wall_s:
-                break
-            trainer.collect(c.collect_steps)
-            if len(trainer.replay) < c.learning_starts:
-                continue
-            for _ in range(c.updates_per_collect):
-                metrics = trainer.update()
-                losses.append(metrics["loss"])
-            trainer.wall_s = wall0 + time.monotonic() - started
-            u = trainer.learner.updates
-            logger.scalars(u, {f"finetune/{k}": v for k, v in metrics.items()})
-            if logger.due():
-                succ = float(np.mean([s for s, _ in trainer.recent])) if trainer.recent else float("nan")
-                steps = float(np.mean([t for _, t in trainer.recent])) if trainer.recent else float("nan")
-                logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps,
-                                   "buffer/size": len(trainer.replay)})
-                logger.progress(u, f"loss {np.mean(losses):.4f} td {metrics['td_abs']:.3f} "
-                                   f"imitation {metrics['imitation_loss']:.3f} episodes "
-                                   f"{trainer.episodes} success {succ:.2f} steps {steps:.0f} "
-                                   f"buffer {len(trainer.replay)} "
-                                   f"env_steps {trainer.env_steps} curriculum: {frontier(trainer.curriculum)}")
-                losses.clear()
-                trainer.recent.clear()
-            if time.monotonic() - last_ckpt >= c.checkpoint_interval_s:
-                save_atomic(trainer.state_dict(save_replay), run_dir / "checkpoint.pt")
-                last_ckpt = time.monotonic()
-    finally:  # also on Ctrl-C / SIGINT: the work since the last periodic checkpoint is kept
-        trainer.wall_s = wall0 + time.monotonic() - started
-        save_atomic(trainer.state_dict(save_replay), run_dir / "checkpoint.pt")
-        logger.close()
+    train_loop(trainer, config, Path(run_dir))
     return trainer
