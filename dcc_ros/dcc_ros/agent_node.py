@@ -83,6 +83,14 @@ class StepWork:
 
 
 @dataclass
+class Outbox:
+    """One round's publisher to one peer and the message reused for it (``publish`` copies it out)."""
+
+    publisher: rclpy.publisher.Publisher
+    message: Request | Reply
+
+
+@dataclass
 class AgentConfig:
     """The agent's ROS parameters (declared on the host node, see `main`)."""
 
@@ -130,8 +138,9 @@ class AgentNode(Node):
         self.episode_id: int | None = None
         self.work: StepWork | None = None
         self.early: dict[tuple[int, int], list[Request | Reply]] = {}
-        self.request_pubs: dict[int, rclpy.publisher.Publisher] = {}
-        self.reply_pubs: dict[int, rclpy.publisher.Publisher] = {}
+        # Per peer, created when first needed (or all at start-up, ``precreate_publishers``).
+        self.request_out: dict[int, Outbox] = {}
+        self.reply_out: dict[int, Outbox] = {}
         self.last_done_step = -1  # last step of the current episode this agent acted on
 
         self.action_pub = self.create_publisher(Action, action_topic(agent_id), WRITER_QOS)
@@ -155,24 +164,24 @@ class AgentNode(Node):
         self.wait_timer = self.create_timer(max(min(self.request_timeout, self.reply_timeout) / 4, 1e-3),
                                             self.on_wait_timeout)
         # Outgoing messages are built once and refilled: publish copies them out synchronously.
-        self.request_msgs: dict[int, Request] = {}
-        self.reply_msgs: dict[int, Reply] = {}
         self.action_msg = Action()
         self.one_hot = [torch.zeros(NUM_ACTIONS)] + [torch.eye(NUM_ACTIONS)[a].clone() for a in range(NUM_ACTIONS)]
 
     # --- publishers to neighbours, created when first needed ---------------------------------------
-    def _publisher(self, table: dict, msg_type: type, topic_of, peer: int):  # noqa: ANN001
-        pub = table.get(peer)
-        if pub is None:
-            pub = table[peer] = self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort))
-        return pub
+    def _outbox(self, table: dict[int, Outbox], msg_type: type[Request] | type[Reply], topic_of,  # noqa: ANN001
+                peer: int) -> Outbox:
+        box = table.get(peer)
+        if box is None:
+            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort)),
+                                       msg_type(sender_id=self.agent_id, receiver_id=peer))
+        return box
 
     def ensure_peer_publishers(self, peers: range | list[int]) -> None:
         """Create round-1 and round-2 publishers ahead of the first step (the launcher does this)."""
         for j in peers:
             if j != self.agent_id:
-                self._publisher(self.request_pubs, Request, request_topic, j)
-                self._publisher(self.reply_pubs, Reply, reply_topic, j)
+                self._outbox(self.request_out, Request, request_topic, j)
+                self._outbox(self.reply_out, Reply, reply_topic, j)
 
     def inject(self, msg: Request | Reply, handler) -> None:  # noqa: ANN001
         """The transport's fault injector: drop or delay incoming protocol messages as configured."""
@@ -195,8 +204,8 @@ class AgentNode(Node):
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
         if self.action_pub.get_subscription_count() < 1:
             return
-        for pub in (*self.request_pubs.values(), *self.reply_pubs.values()):
-            if pub.get_subscription_count() < self.inbox_readers:
+        for box in (*self.request_out.values(), *self.reply_out.values()):
+            if box.publisher.get_subscription_count() < self.inbox_readers:
                 return
         self.ready_timer.cancel()
         self.ready_pub.publish(Bool(data=True))
@@ -241,16 +250,15 @@ class AgentNode(Node):
             stamp = self.get_clock().now().to_msg()
             e_vec, empty = float_array(e.numpy()), float_array(EMPTY)
             for j, (dx, dy) in neighbours.items():
-                req = self.request_msgs.get(j)
-                if req is None:
-                    req = self.request_msgs[j] = Request(sender_id=self.agent_id, receiver_id=j)
+                box = self._outbox(self.request_out, Request, request_topic, j)
+                req = box.message
                 req.header.stamp = stamp
                 req.episode_id, req.step = obs.episode_id, obs.step
                 req.requested = j in scope
                 req.dx, req.dy = dx, dy  # receiver - sender
                 req.message = e_vec if req.requested else empty
                 sign(self.key, "request", req)
-                self._publisher(self.request_pubs, Request, request_topic, j).publish(req)
+                box.publisher.publish(req)
         self.wait_deadline = started + self.request_timeout
         for early in self.early.pop(key, []):
             (self.on_request if isinstance(early, Request) else self.on_reply)(early)
@@ -364,15 +372,14 @@ class AgentNode(Node):
                 stamp = self.get_clock().now().to_msg()
                 e1_vec = float_array(work.e1.numpy())
                 for j in requesters:
-                    rep = self.reply_msgs.get(j)
-                    if rep is None:
-                        rep = self.reply_msgs[j] = Reply(sender_id=self.agent_id, receiver_id=j)
+                    box = self._outbox(self.reply_out, Reply, reply_topic, j)
+                    rep = box.message
                     rep.header.stamp = stamp
                     rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
                     rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
                     rep.message = e1_vec
                     sign(self.key, "reply", rep)
-                    self._publisher(self.reply_pubs, Reply, reply_topic, j).publish(rep)
+                    box.publisher.publish(rep)
             self.wait_deadline = time.monotonic() + self.reply_timeout
             timed_out = False
         missing = [j for j in work.scope if j not in work.replies and j not in work.timed_out
