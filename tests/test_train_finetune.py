@@ -51,16 +51,16 @@ def test_resume_gives_the_same_next_update(tmp_path):
     assert resumed.learner.updates == first.learner.updates == 2
 
 
-def test_imitation_anchor_adds_the_expert_cross_entropy_to_the_td_loss():
+def test_imitation_anchor_adds_the_expert_cross_entropy_to_the_weighted_td_loss():
     config = _tiny_config()
-    config.imitation_weight = 0.5
+    config.imitation_weight, config.td_weight = 0.5, 0.2
     trainer = FinetuneTrainer(config)
     trainer.collect(40)
     batch = trainer.replay.sample(config.batch_size, config.learn_len)
     assert (batch.labels >= 0).any(), "the collector labels visited states with the expert's actions"
     metrics = trainer.update()
     assert metrics["imitation_loss"] > 0 and np.isfinite(metrics["imitation_loss"])
-    assert np.isclose(metrics["loss"], metrics["td_loss"] + 0.5 * metrics["imitation_loss"], rtol=1e-5)
+    assert np.isclose(metrics["loss"], 0.2 * metrics["td_loss"] + 0.5 * metrics["imitation_loss"], rtol=1e-5)
     plain = FinetuneTrainer(_tiny_config())
     plain.collect(10)
     assert not plain.collector.config.label_with_expert  # no anchor, no labelling cost

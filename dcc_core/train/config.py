@@ -142,6 +142,10 @@ class FinetuneConfig:
     # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).
     imitation_weight: float = 0.0
     imitation_temperature: float = 0.1
+    # The TD loss's factor (1 = the paper's loss). Anchored to the expert with factor 1, the TD loss (1-4, against
+    # 0.1-0.3 for the imitation term) drove the gradient and lost the imitation's success after ~250 updates:
+    # a small factor lets the return adjust the expert's ranking instead of replacing it.
+    td_weight: float = 1.0
     ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (exported with --weights ema)
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=16384, burn_in=8))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)

@@ -56,6 +56,7 @@ class FinetuneTrainer:
         self.learner.heads_only_updates = c.heads_only_updates
         self.learner.imitation_weight = c.imitation_weight
         self.learner.imitation_temperature = c.imitation_temperature
+        self.learner.td_weight = c.td_weight
         r = c.replay
         self.replay = PrioritizedSequenceReplay(r.capacity, r.chunk_len, r.burn_in, r.n_step, r.max_agents,
                                                 r.hidden_size, r.alpha, r.beta, r.priority_eps, seed=c.seed)

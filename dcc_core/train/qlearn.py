@@ -37,6 +37,7 @@ class QLearner:
         self.updates = 0
         self.heads_only_updates = 0  # the first this-many updates train only the adv/state heads
         self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
+        self.td_weight = 1.0  # the TD loss's factor (the paper's loss is TD alone, factor 1)
         self.imitation_temperature = 0.1
 
     def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -59,11 +60,11 @@ class QLearner:
         maskf = mask.to(td.dtype)
         weights = tb.weights[:, None, None]
         td_loss = (weights * td.pow(2) * maskf).sum() / maskf.sum().clamp(min=1.0)
-        loss = td_loss
+        loss = self.td_weight * td_loss
         imitation = torch.zeros(())
         if self.imitation_weight > 0 and bool((mask & (tb.labels >= 0)).any()):
             imitation, _ = imitation_loss(q, tb.labels, mask, self.imitation_temperature)
-            loss = td_loss + self.imitation_weight * imitation
+            loss = loss + self.imitation_weight * imitation
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.updates < self.heads_only_updates:
