@@ -206,6 +206,33 @@ def bench_latency(policy: Policy, runs: int) -> list[tuple[str, float]]:
     return rows
 
 
+STREAMED_LAYERS = (("conv1", 0, 49), ("conv2", 2, 25), ("conv3", 4, 9), ("conv4", 6, 1),
+                   ("GRU input map", 8, 1), ("GRU hidden map", 9, 1))  # (name, per-agent operand, rows)
+
+
+def bench_weight_streaming(policy: Policy, runs: int, copies: int = 8) -> list[tuple[str, float, int, float, float]]:
+    """Each GEMM of a ``propose`` without neighbours, on its own: with its weights hot (the same matrix
+    again: in L2 when it fits) and cold (cycling through ``copies`` copies, so that each call reads its
+    weights from L3 as a ``propose`` does: together they are larger than L2). Rows (name, MB, rows, hot
+    us, cold us)."""
+    operands = policy.module.per_agent_weights
+    rows = []
+    for name, k, m in STREAMED_LAYERS:
+        weight = operands[k]
+        hot, cold = _linear_hot_cold(weight, operands[k + 1] if k < 8 else None, m, runs * 200, copies)
+        rows.append((name, weight.numel() * 4 / 1e6, m, 1000 * hot, 1000 * cold))
+    return rows
+
+
+def _linear_hot_cold(weight: Tensor, bias: Tensor | None, rows: int, runs: int, copies: int) -> tuple[float, float]:
+    mats = [weight.clone() for _ in range(copies)]  # clone keeps the per-agent (in, out)-contiguous strides
+    x = torch.randn(rows, weight.shape[1])
+    turn = iter(range(10**12))
+    hot = median_ms(lambda: torch.nn.functional.linear(x, mats[0], bias), runs)
+    cold = median_ms(lambda: torch.nn.functional.linear(x, mats[next(turn) % copies], bias), runs)
+    return hot, cold
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--agents", type=int, nargs="+", default=list(BenchConfig.agents))
@@ -225,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         policies = {name: load_policy(export_policy(net, Path(tmp) / f"{name}.pt"))
                     for name, net in (("default", default_net), ("lively", lively_net))}
         latency = bench_latency(policies["lively"], cfg.runs)
+        streaming = bench_weight_streaming(policies["lively"], cfg.runs)
         for name, net in (("default", default_net), ("lively", lively_net)):
             rows += bench_steps(cfg, name, net, policies[name])
 
@@ -239,6 +267,17 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| per-agent call (lively weights, TorchScript) | CPU ms |\n|---|---|")
     for label, ms in latency:
         print(f"| {label} | {ms:.3f} |")
+    print("\n| GEMM of a propose without neighbours | weights MB | rows | hot us | cold us | cold GB/s |\n"
+          "|---|---|---|---|---|---|")
+    for name, mb, m, hot, cold in streaming:
+        print(f"| {name} | {mb:.2f} | {m} | {hot:.1f} | {cold:.1f} | {mb * 1e3 / cold:.0f} |")
+    cold_sum = sum(cold for *_, cold in streaming)
+    print(f"| all six | {sum(mb for _, mb, *_ in streaming):.2f} | | {sum(h for *_, h, _ in streaming):.1f} "
+          f"| {cold_sum:.1f} | |")
+    for r in rows:
+        if r.weights == "default" and r.agents == max(cfg.agents):
+            print(f"weight streaming alone, {r.agents} proposes: {r.agents * cold_sum / 1e3:.1f} ms "
+                  f"= {r.agents * cold_sum / 1e3 / r.batched_ms:.2f}x the batched step ({r.batched_ms:.2f} ms)")
     at_64 = [r for r in rows if r.agents == 64 and r.weights == "default"]
     if at_64:
         print(f"\nbatched at 64 agents (default weights): {at_64[0].batched_ms:.1f} ms; authors-style on this machine "
