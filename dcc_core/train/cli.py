@@ -44,6 +44,11 @@ def _flag_type(default: Any) -> Any:
     return str
 
 
+def _flag_name(path: str) -> str:
+    """``curriculum.max_agents`` -> ``--curriculum-max-agents``."""
+    return "--" + path.replace(".", "-").replace("_", "-")
+
+
 def _add_config_flags(parser: argparse.ArgumentParser, instance: Any, prefix: str = "") -> None:
     """One flag per field of the config ``instance`` (its values are the defaults shown)."""
     for f in dataclasses.fields(instance):
@@ -51,8 +56,7 @@ def _add_config_flags(parser: argparse.ArgumentParser, instance: Any, prefix: st
         if dataclasses.is_dataclass(default):
             _add_config_flags(parser, default, prefix + f.name + ".")
             continue
-        flag = "--" + (prefix + f.name).replace(".", "-").replace("_", "-")
-        parser.add_argument(flag, dest="cfg:" + prefix + f.name, type=_flag_type(default),
+        parser.add_argument(_flag_name(prefix + f.name), dest="cfg:" + prefix + f.name, type=_flag_type(default),
                             default=argparse.SUPPRESS, metavar=f.name.upper(), help=f"default {default!r}")
 
 
@@ -67,7 +71,7 @@ def config_flags(config: Any, prefix: str = "", default: Any = None) -> list[str
             flags += config_flags(value, prefix + f.name + ".", base)
         elif value != base:
             text = ",".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
-            flags += ["--" + (prefix + f.name).replace(".", "-").replace("_", "-"), text]
+            flags += [_flag_name(prefix + f.name), text]
     return flags
 
 

@@ -55,11 +55,12 @@ def to_tensors(batch: SequenceBatch, device: torch.device | str = "cpu") -> Tens
 
 
 def imitation_loss(q: torch.Tensor, labels: torch.Tensor, learned: torch.Tensor,
-                   temperature: float) -> tuple[torch.Tensor, torch.Tensor]:
+                   temperature: float, reduction: str = "mean") -> tuple[torch.Tensor, torch.Tensor]:
     """Cross-entropy of Q / temperature on the expert's labels over the learned (step, agent) entries that have
-    one (label >= 0), and the mask it used; ``argmax Q`` is then the imitated action."""
+    one (label >= 0), and the mask it used; ``argmax Q`` is then the imitated action. ``reduction="none"``:
+    one loss per entry of ``q[mask]``."""
     mask = learned & (labels >= 0)
-    return F.cross_entropy(q[mask] / temperature, labels[mask]), mask
+    return F.cross_entropy(q[mask] / temperature, labels[mask], reduction=reduction), mask
 
 
 def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:
@@ -364,11 +365,11 @@ def train_loop(trainer: LoopTrainer, config: LoopConfig, run_dir: Path) -> None:
             if logger.due():
                 outcomes = np.array(trainer.recent, dtype=np.float64).reshape(-1, 2)
                 succ, steps = outcomes.mean(0) if len(outcomes) else (float("nan"), float("nan"))
-                logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps,
-                                   "buffer/size": trainer.buffer_size()})
+                size = trainer.buffer_size()
+                logger.scalars(u, {"episodes/success": succ, "episodes/steps": steps, "buffer/size": size})
                 logger.progress(u, f"loss {np.mean(losses):.4f} {trainer.progress(metrics)} "
                                    f"episodes {trainer.counters.episodes} success {succ:.2f} steps {steps:.0f} "
-                                   f"buffer {trainer.buffer_size()} env_steps {trainer.counters.env_steps} "
+                                   f"buffer {size} env_steps {trainer.counters.env_steps} "
                                    f"curriculum: {frontier(trainer.curriculum)}")
                 losses.clear()
                 trainer.recent.clear()

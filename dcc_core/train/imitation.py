@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from dcc_core.instances import Curriculum
 from dcc_core.model import DCCNet
@@ -95,15 +94,13 @@ class ImitationTrainer:
         (B, seq_len), the step's priority when ``priority_alpha`` > 0."""
         tb = to_tensors(batch)
         q = unroll(self.net, tb)  # (B, W, n, 5)
-        loss, mask = imitation_loss(q, tb.labels, tb.learn[:, :, None] & tb.agent_mask[:, None, :],
-                                    self.config.temperature)
+        per_entry, mask = imitation_loss(q, tb.labels, tb.learn[:, :, None] & tb.agent_mask[:, None, :],
+                                         self.config.temperature, reduction="none")
         accuracy = float((q[mask].argmax(-1) == tb.labels[mask]).float().mean())
-        with torch.no_grad():
-            entry = torch.zeros(mask.shape)
-            entry[mask] = F.cross_entropy(q[mask] / self.config.temperature, tb.labels[mask], reduction="none")
-            window = slice(batch.burn_in, batch.burn_in + batch.index.shape[1])
-            step_loss = entry.amax(-1)[:, window].numpy()
-        return loss, accuracy, step_loss
+        entry = torch.zeros(mask.shape)
+        entry[mask] = per_entry.detach()
+        window = slice(batch.burn_in, batch.burn_in + batch.index.shape[1])
+        return per_entry.mean(), accuracy, entry.amax(-1)[:, window].numpy()
 
     def update(self) -> dict[str, float]:
         self.net.train()
