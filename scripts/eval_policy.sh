@@ -2,8 +2,8 @@
 # The shipped policy's evaluation (models/dcc_policy.md): dcc-eval on the project's 40x40 test sets, comm
 # modes dcc and none, a line per set as it finishes; results (.json, .md, .png) under OUT.
 #   scripts/eval_policy.sh POLICY OUT [CASES...]
-# CASES: "MODE AGENTS N" triples, default the model card's (all 200 cases up to 16 agents; fewer at 32 and
-# 64, where one case of a failing policy runs its whole 256 steps and a full set takes 5-20 minutes here).
+# CASES: "MODE AGENTS N" triples, default all 200 cases of every set in both modes (about 27 minutes here,
+# most of it dcc at 64 agents, where each failed case runs its whole 256 steps).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 [ $# -ge 2 ] || { echo "usage: scripts/eval_policy.sh POLICY OUT [\"MODE AGENTS N\" ...]" >&2; exit 2; }
@@ -11,8 +11,8 @@ POLICY=$1 OUT=$2
 shift 2
 [ -f "$POLICY" ] || { echo "eval_policy: policy $POLICY does not exist" >&2; exit 2; }
 SPECS=("$@")
-[ ${#SPECS[@]} -gt 0 ] || SPECS=("dcc 4 200" "dcc 8 200" "dcc 16 200" "dcc 32 100" "dcc 64 50"
-                                 "none 4 200" "none 8 200" "none 16 200" "none 32 50" "none 64 30")
+[ ${#SPECS[@]} -gt 0 ] || SPECS=("dcc 4 200" "dcc 8 200" "dcc 16 200" "dcc 32 200" "dcc 64 200"
+                                 "none 4 200" "none 8 200" "none 16 200" "none 32 200" "none 64 200")
 mkdir -p "$OUT"
 for spec in "${SPECS[@]}"; do
   read -r mode agents cases <<<"$spec"
