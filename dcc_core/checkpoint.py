@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import pickle
+import re
 import sys
+import warnings
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -61,9 +63,14 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
             if any(name.endswith("/constants.pkl") for name in archive.namelist()):
                 raise ValueError(f"{path} is a TorchScript file (already a policy?), not a state_dict")
     try:
-        loaded = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # not a state_dict: our one-line error alone, without torch's notice
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            loaded = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError) as error:
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        if reason.startswith("Weights only load failed"):  # torch's advice to unpickle code does not apply here
+            detail = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", str(error))
+            reason = "the weights-only unpickler refused it" + (f" ({detail.group(1).strip()})" if detail else "")
         raise ValueError(f"{path} is not a PyTorch state_dict file: {reason}") from None
     if not isinstance(loaded, Mapping) or not all(isinstance(v, Tensor) for v in loaded.values()):
         what = type(loaded).__name__

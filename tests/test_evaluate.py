@@ -184,6 +184,7 @@ def run_main(capsys: pytest.CaptureFixture, args: list[str]) -> tuple[int, str]:
         (["--policy", "follow", "--test-set", "{bad}"], "case 0: start of agent 0"),
     ],
 )
+@pytest.mark.filterwarnings("error")  # one line means no warning printed beside it either
 def test_bad_input_is_one_line_error(tmp_path: Path, tiny_sets: list[Path], capsys: pytest.CaptureFixture,
                                      args: list[str], message: str) -> None:
     grid = np.zeros((5, 5), dtype=np.int64)
