@@ -67,10 +67,10 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
             warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
             loaded = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError) as error:
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        if reason.startswith("Weights only load failed"):  # torch's advice to unpickle code does not apply here
-            detail = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", str(error))
-            reason = "the weights-only unpickler refused it" + (f" ({detail.group(1).strip()})" if detail else "")
+        # the weights-only unpickler's own reason, not torch's preamble advising to unpickle code
+        refused = re.search(r"WeightsUnpickler error:\s*(\S[^\n]*)", str(error))
+        reason = (f"the weights-only unpickler refused it ({refused.group(1).strip()})" if refused
+                  else str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__)
         raise ValueError(f"{path} is not a PyTorch state_dict file: {reason}") from None
     if not isinstance(loaded, Mapping) or not all(isinstance(v, Tensor) for v in loaded.values()):
         what = type(loaded).__name__

@@ -11,8 +11,9 @@ POLICY=$1 OUT=$2
 shift 2
 [ -f "$POLICY" ] || { echo "eval_policy: policy $POLICY does not exist" >&2; exit 2; }
 SPECS=("$@")
-[ ${#SPECS[@]} -gt 0 ] || SPECS=("dcc 4 200" "dcc 8 200" "dcc 16 200" "dcc 32 200" "dcc 64 200"
-                                 "none 4 200" "none 8 200" "none 16 200" "none 32 200" "none 64 200")
+if [ ${#SPECS[@]} -eq 0 ]; then
+  for mode in dcc none; do for agents in 4 8 16 32 64; do SPECS+=("$mode $agents 200"); done; done
+fi
 mkdir -p "$OUT"
 for spec in "${SPECS[@]}"; do
   read -r mode agents cases <<<"$spec"
