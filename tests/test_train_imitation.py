@@ -77,6 +77,46 @@ def test_curriculum_advances_from_collected_episodes():
     assert (2, 10) in curriculum.settings and (1, 15) in curriculum.settings
 
 
+def test_failed_episode_is_restarted_from_before_it_stalled():
+    from dcc_core.instances import Curriculum
+
+    curriculum = Curriculum(CurriculumConfig(start_agents=3, start_size=10, window=50, pass_rate=0.9))
+    config = CollectorConfig(num_envs=1, chunk_len=8, burn_in=0, n_step=0, label_with_expert=True,
+                             episode_limit=6, hard_start_prob=1.0, hard_start_rewind=2)
+    collector = Collector(config, curriculum, np.random.default_rng(0))
+    net = DCCNet().eval()  # PyTorch's default scale: agents barely move, so every 6-step episode fails
+    collector.slots.append(collector._new_slot())
+    first = collector.slots[0]
+    grid, goals = first.world.grid.copy(), first.world.goals.copy()
+    stats = []
+    while not stats:
+        _, stats = collector.step(net)
+    assert not stats[0].success and not stats[0].hard_start
+    restarted = collector.slots[0]  # the same map and goals, from a configuration the failed episode visited
+    assert restarted.hard_start and not collector.hard_starts
+    assert np.array_equal(restarted.world.grid, grid) and np.array_equal(restarted.world.goals, goals)
+    assert len(first.history) == 7
+    assert any(np.array_equal(restarted.world.positions, visited) for visited in first.history)
+    while True:
+        _, stats = collector.step(net)
+        if stats:
+            break
+    assert stats[0].hard_start and collector.slots[0].hard_start  # a restart that fails again is kept again
+    assert list(curriculum.history[(3, 10)]) == [False]  # restarts are not draws of the setting
+
+    # The restart point is ``hard_start_rewind`` steps before the last move, not the frozen end state.
+    slot = collector.slots[0]
+    moves = [slot.world.positions.copy() for _ in range(10)]
+    for t in range(1, 6):
+        moves[t] = moves[t - 1].copy()
+        moves[t][0, 0] += 1 if t % 2 else -1  # agent 0 steps back and forth, then freezes from step 5
+    for t in range(6, 10):
+        moves[t] = moves[5].copy()
+    slot.history = moves
+    collector._keep_hard_start(slot)
+    assert np.array_equal(collector.hard_starts[-1][2], moves[3])
+
+
 def test_tiny_imitation_run_loss_falls():
     trainer = ImitationTrainer(_tiny_config())
     trainer.collect(40)

@@ -111,6 +111,7 @@ class EpisodeStat:
     success: bool
     steps: int
     agent0_return: float
+    hard_start: bool = False  # restarted a recent failure (``CollectorConfig.hard_start_prob``)
 
 
 @dataclass
@@ -121,6 +122,8 @@ class _EnvSlot:
     recorder: EpisodeRecorder
     labeler: PIBTLabeler | None
     agent0_return: float = 0.0
+    hard_start: bool = False
+    history: list[np.ndarray] = field(default_factory=list)  # positions before each step
 
 
 @dataclass
@@ -135,6 +138,11 @@ class CollectorConfig:
     episode_limit: int | None = None  # None = the world's default (256 up to 40x40)
     frontier_prob: float = 0.0  # chance to draw among the newest quarter of unlocked settings
     report_to_curriculum: bool = True  # False for Ape-X actors: the driver owns the curriculum
+    # Chance that a new episode restarts a recent failure (same map and goals) from ``hard_start_rewind``
+    # steps before its agents last moved: more rollouts, and labels, from the states that end in deadlock.
+    hard_start_prob: float = 0.0
+    hard_start_rewind: int = 16
+    hard_start_capacity: int = 64  # most recent failures kept; each is restarted once (again if it fails again)
 
 
 @dataclass
@@ -152,8 +160,14 @@ class Collector:
     rng: np.random.Generator
     slots: list[_EnvSlot] = field(default_factory=list)
     env_steps: int = 0
+    hard_starts: deque[tuple[Setting, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=deque)
 
     def _new_slot(self) -> _EnvSlot:
+        if self.hard_starts and self.rng.random() < self.config.hard_start_prob:
+            index = int(self.rng.integers(len(self.hard_starts)))
+            self.hard_starts.rotate(-index)
+            setting, grid, starts, goals = self.hard_starts.popleft()
+            return self._slot(setting, grid, starts, goals, hard_start=True)
         settings = self.curriculum.settings
         if self.config.frontier_prob > 0 and self.rng.random() < self.config.frontier_prob:
             # Unlock order is the list order, so the tail is the curriculum's frontier.
@@ -162,14 +176,28 @@ class Collector:
         else:
             setting = self.curriculum.sample(self.rng)
         agents, size = setting
-        grid, starts, goals = random_instance(self.rng, size, agents)
+        return self._slot(setting, *random_instance(self.rng, size, agents))
+
+    def _slot(self, setting: Setting, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
+              hard_start: bool = False) -> _EnvSlot:
         world = MAPFWorld(grid, starts, goals, max_steps=self.config.episode_limit)
         # PIBT run alongside the rollout (its running priorities break oscillations): the DAgger labeler.
         labeler = None
         if self.config.label_with_expert:
             labeler = PIBTLabeler(grid, goals, dist=world.goal_distances, seed=int(self.rng.integers(2**31)))
-        return _EnvSlot(world, setting, torch.zeros(agents, 256),
-                        EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler)
+        return _EnvSlot(world, setting, torch.zeros(world.num_agents, 256),
+                        EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler,
+                        hard_start=hard_start)
+
+    def _keep_hard_start(self, s: _EnvSlot) -> None:
+        """Remember a failed episode's configuration ``hard_start_rewind`` steps before its last move."""
+        history = s.history
+        last_move = next((t for t in range(len(history) - 1, 0, -1)
+                          if not np.array_equal(history[t], history[t - 1])), 0)
+        start = history[max(0, last_move - self.config.hard_start_rewind)]
+        self.hard_starts.append((s.setting, s.world.grid, start, s.world.goals))
+        while len(self.hard_starts) > self.config.hard_start_capacity:
+            self.hard_starts.popleft()
 
     @torch.no_grad()
     def step(self, net: DCCNet, expert_prob: float = 0.0, epsilons: np.ndarray | float = 0.0
@@ -211,6 +239,8 @@ class Collector:
                 actions[:explore.size][explore] = self.rng.integers(NUM_ACTIONS, size=int(explore.sum()))
             last_act = world.last_actions.copy()
             before = world.positions.copy()
+            if self.config.hard_start_prob > 0:
+                s.history.append(before)
             result = world.step(actions)
             self.env_steps += 1
             s.agent0_return += float(result.rewards[0])
@@ -219,8 +249,12 @@ class Collector:
             s.hidden = hidden_next[b, :k].clone()
             if result.done or world.t >= world.max_steps:
                 chunks += s.recorder.finish()
-                stats.append(EpisodeStat(s.setting, bool(result.done), world.t, s.agent0_return))
-                if self.config.report_to_curriculum:
+                stats.append(EpisodeStat(s.setting, bool(result.done), world.t, s.agent0_return, s.hard_start))
+                if self.config.hard_start_prob > 0 and not result.done:
+                    s.history.append(world.positions.copy())
+                    self._keep_hard_start(s)
+                # A restarted failure is not a draw of its setting: it would bias the curriculum's pass rate.
+                if self.config.report_to_curriculum and not s.hard_start:
                     self.curriculum.report(s.setting, bool(result.done))
                 self.slots[b] = self._new_slot()
         return chunks, stats

@@ -101,6 +101,7 @@ class ImitationConfig:
     log_interval_s: float = 30.0
     num_threads: int = 2
     frontier_prob: float = 0.5  # half the episodes from the newest unlocked settings: reach 16 agents sooner
+    hard_start_prob: float = 0.0  # > 0: that share of episodes restarts a recent failure shortly before it stalled
     # The expert drives early episodes, so the learner meets the big settings sooner with a short window.
     curriculum: CurriculumConfig = field(default_factory=lambda: CurriculumConfig(window=20, pass_rate=0.8))
 

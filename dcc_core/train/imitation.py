@@ -61,7 +61,7 @@ class ImitationTrainer:
         self.collector = Collector(
             CollectorConfig(num_envs=config.num_envs, chunk_len=config.seq_len, burn_in=config.burn_in,
                             n_step=0, comm_mode=config.comm_mode, label_with_expert=True,
-                            frontier_prob=config.frontier_prob),
+                            frontier_prob=config.frontier_prob, hard_start_prob=config.hard_start_prob),
             self.curriculum, self.rng)
         self.updates = 0
         self.counters = Counters()
@@ -84,7 +84,8 @@ class ImitationTrainer:
                 self.dataset.add(chunk)
             self.counters.env_steps += self.config.num_envs
             self.counters.episodes += len(stats)
-            self.recent += [(st.success, st.steps) for st in stats]
+            # The progress line's success stays a measure of fresh episodes; restarted failures are harder.
+            self.recent += [(st.success, st.steps) for st in stats if not st.hard_start]
 
     def buffer_size(self) -> int:
         return len(self.dataset)
