@@ -342,6 +342,8 @@ class Counters:
     env_steps: int = 0
     episodes: int = 0
     wall_s: float = 0.0  # training time over all sittings
+    hard_starts: int = 0  # episodes that restarted a failure (``CollectorConfig.hard_start_prob``)
+    hard_starts_solved: int = 0
 
 
 class LoopConfig(Protocol):
