@@ -93,7 +93,7 @@ def test_failed_episode_is_restarted_from_before_it_stalled():
         _, stats = collector.step(net)
     assert not stats[0].success and not stats[0].hard_start
     restarted = collector.slots[0]  # the same map and goals, from a configuration the failed episode visited
-    assert restarted.hard_start and not collector.hard_starts
+    assert restarted.hard_start and len(collector.hard_starts) == 1  # kept: drawn again with replacement
     assert np.array_equal(restarted.world.grid, grid) and np.array_equal(restarted.world.goals, goals)
     assert len(first.history) == 7
     assert any(np.array_equal(restarted.world.positions, visited) for visited in first.history)
@@ -101,7 +101,8 @@ def test_failed_episode_is_restarted_from_before_it_stalled():
         _, stats = collector.step(net)
         if stats:
             break
-    assert stats[0].hard_start and collector.slots[0].hard_start  # a restart that fails again is kept again
+    assert stats[0].hard_start and collector.slots[0].hard_start
+    assert len(collector.hard_starts) == 2  # a restart that fails again is added again
     assert list(curriculum.history[(3, 10)]) == [False]  # restarts are not draws of the setting
 
     # The restart point is ``hard_start_rewind`` steps before the last move, not the frozen end state.

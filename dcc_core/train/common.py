@@ -142,7 +142,7 @@ class CollectorConfig:
     # steps before its agents last moved: more rollouts, and labels, from the states that end in deadlock.
     hard_start_prob: float = 0.0
     hard_start_rewind: int = 16
-    hard_start_capacity: int = 64  # most recent failures kept; each is restarted once (again if it fails again)
+    hard_start_capacity: int = 64  # most recent failures, drawn uniformly (a restart that fails again is added again)
 
 
 @dataclass
@@ -161,12 +161,11 @@ class Collector:
     slots: list[_EnvSlot] = field(default_factory=list)
     env_steps: int = 0
     hard_starts: deque[tuple[Setting, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=deque)
+    """(setting, grid, configuration, goals) of recent failures, oldest first; not saved in checkpoints."""
 
     def _new_slot(self) -> _EnvSlot:
         if self.hard_starts and self.rng.random() < self.config.hard_start_prob:
-            index = int(self.rng.integers(len(self.hard_starts)))
-            self.hard_starts.rotate(-index)
-            setting, grid, starts, goals = self.hard_starts.popleft()
+            setting, grid, starts, goals = self.hard_starts[int(self.rng.integers(len(self.hard_starts)))]
             return self._slot(setting, grid, starts, goals, hard_start=True)
         settings = self.curriculum.settings
         if self.config.frontier_prob > 0 and self.rng.random() < self.config.frontier_prob:
