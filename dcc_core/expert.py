@@ -473,26 +473,45 @@ class PIBTLabeler:
     """PIBT run alongside one rollout: call it with the positions at every step, in order.
 
     It keeps PIBT's running priorities (start: ``dist / free cells``; then +1 for every step an agent is
-    off its goal, back to the fraction when on it) and a seeded tie-breaking stream, so agents that stay
-    blocked gain priority and oscillations break up. Along its own rollout it is plain PIBT with the swap
-    technique (``pibt_solve(..., swap=True)``: 99% solved at 64 agents on 40x40); along a learner's
-    rollout it labels every state with what PIBT would do there given the history so far.
+    off its goal, back to the fraction when on it) and a seeded tie-breaking stream (``seed=None``: ties
+    without chance), so agents that stay blocked gain priority and oscillations break up. Along its own
+    rollout it is plain PIBT with the swap technique (``pibt_solve(..., swap=True)``: 99% solved at 64
+    agents on 40x40); along a learner's rollout it labels every state with what PIBT would do there given
+    the history so far.
+
+    With ``stall_steps`` > 0, an agent that has stood off its goal for that many steps in a row decides
+    before all others, and stalled agents among themselves by cell (the higher flat index first). PIBT's own
+    order rests on how long each agent has been off its goal and on its start distance, which its neighbour
+    cannot observe, so a head-on pair that a learner has frozen gets "who backs off" labels that look like
+    a coin flip from either side; this order is one both can tell from their offset to each other.
     """
 
-    def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None, seed: int = 0):
+    def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None, seed: int | None = 0,
+                 stall_steps: int = 0):
         self.grid, _, self.goals = _checked(grid, goals, goals, "goal")
         self.inst = _labeling_instance(self.grid, self.goals, dist)
-        self.rng = random.Random(seed)
+        self.rng = random.Random(seed) if seed is not None else None  # None: ties without chance
         self.priorities: list[float] | None = None
+        self.stall_steps = stall_steps
+        self.still: list[int] = []  # steps each agent has stood on its current cell
+        self.config: list[int] = []
 
     def __call__(self, positions: np.ndarray) -> np.ndarray:
         _, positions, _ = _checked(self.grid, positions, self.goals, "position")
         config = self.inst.flat(positions)
         if self.priorities is None:
             self.priorities = _initial_priorities(self.inst, config)
+            self.still = [0] * len(config)
         else:
             self.priorities = _next_priorities(self.priorities, config, self.inst.goals)
-        return _pibt_actions(self.inst, positions, self.priorities, self.rng)
+            self.still = [n + 1 if v == u else 0 for n, v, u in zip(self.still, config, self.config, strict=True)]
+        self.config = config
+        priorities = self.priorities
+        if self.stall_steps > 0:
+            top = max(priorities) + 1.0
+            priorities = [top + (v + 1) / (self.inst.num_cells + 1) if n >= self.stall_steps and v != g else p
+                          for p, n, v, g in zip(priorities, self.still, config, self.inst.goals, strict=True)]
+        return _pibt_actions(self.inst, positions, priorities, self.rng)
 
 
 def plan_actions(plan: np.ndarray) -> np.ndarray:

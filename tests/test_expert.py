@@ -296,3 +296,26 @@ def test_bad_input_raises_a_clear_error() -> None:
         expert.expert_actions(grid, ok_starts, ok_goals, dist=np.zeros((1, 6, 5)))
     with pytest.raises(ValueError, match="priorities"):
         expert.expert_actions(grid, ok_starts, ok_goals, priorities=np.zeros(3))
+
+
+def test_stalled_agents_are_labelled_in_an_order_they_can_observe():
+    # A head-on pair in a corridor with one side pocket. Which of them backs off is decided, in plain
+    # PIBT, by priorities that come from the histories (start distances); once both have stood still for
+    # ``stall_steps``, the stall rule decides it by their cells, so two histories give the same labels.
+    grid = np.ones((3, 5), np.int64)
+    grid[0, :] = 0
+    grid[1, 2] = 0
+    goals = np.array([[0, 4], [0, 0]])
+    stalled = np.array([[0, 1], [0, 2]])
+    histories = (np.array([[0, 0], [0, 3]]), np.array([[0, 2], [0, 3]]))  # agent 0, then agent 1 farther
+
+    def labels_once_stalled(stall_steps: int, history: np.ndarray) -> list[list[int]]:
+        labeler = expert.PIBTLabeler(grid, goals, seed=None, stall_steps=stall_steps)  # ties without chance
+        labeler(history)
+        labels = [labeler(stalled).tolist() for _ in range(5)]
+        return labels[2:]  # both agents have stood still for >= 2 steps
+
+    plain = [labels_once_stalled(0, h) for h in histories]
+    ruled = [labels_once_stalled(2, h) for h in histories]
+    assert plain[0] != plain[1], "the check needs plain PIBT's labels to depend on the history"
+    assert ruled[0] == ruled[1]

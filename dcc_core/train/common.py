@@ -142,6 +142,7 @@ class CollectorConfig:
     # steps before its agents last moved: more rollouts, and labels, from the states that end in deadlock.
     hard_start_prob: float = 0.0
     hard_start_rewind: int = 16
+    stall_steps: int = 0  # > 0: the labeler's order for agents stalled that long (``PIBTLabeler``)
     hard_start_capacity: int = 64  # most recent failures, drawn uniformly (a restart that fails again is added again)
 
 
@@ -183,7 +184,8 @@ class Collector:
         # PIBT run alongside the rollout (its running priorities break oscillations): the DAgger labeler.
         labeler = None
         if self.config.label_with_expert:
-            labeler = PIBTLabeler(grid, goals, dist=world.goal_distances, seed=int(self.rng.integers(2**31)))
+            labeler = PIBTLabeler(grid, goals, dist=world.goal_distances, seed=int(self.rng.integers(2**31)),
+                                  stall_steps=self.config.stall_steps)
         return _EnvSlot(world, setting, torch.zeros(world.num_agents, 256),
                         EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler,
                         hard_start=hard_start)

@@ -102,6 +102,7 @@ class ImitationConfig:
     num_threads: int = 2
     frontier_prob: float = 0.5  # half the episodes from the newest unlocked settings: reach 16 agents sooner
     hard_start_prob: float = 0.0  # > 0: that share of episodes restarts a recent failure shortly before it stalled
+    stall_steps: int = 0  # > 0: label agents stalled that long off goal with an order they can observe
     # The expert drives early episodes, so the learner meets the big settings sooner with a short window.
     curriculum: CurriculumConfig = field(default_factory=lambda: CurriculumConfig(window=20, pass_rate=0.8))
 

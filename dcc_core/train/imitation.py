@@ -61,7 +61,8 @@ class ImitationTrainer:
         self.collector = Collector(
             CollectorConfig(num_envs=config.num_envs, chunk_len=config.seq_len, burn_in=config.burn_in,
                             n_step=0, comm_mode=config.comm_mode, label_with_expert=True,
-                            frontier_prob=config.frontier_prob, hard_start_prob=config.hard_start_prob),
+                            frontier_prob=config.frontier_prob, hard_start_prob=config.hard_start_prob,
+                            stall_steps=config.stall_steps),
             self.curriculum, self.rng)
         self.updates = 0
         self.counters = Counters()
