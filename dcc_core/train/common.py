@@ -142,8 +142,8 @@ class CollectorConfig:
     # steps before its agents last moved: more rollouts, and labels, from the states that end in deadlock.
     hard_start_prob: float = 0.0
     hard_start_rewind: int = 16
-    stall_steps: int = 0  # > 0: the labeler's order for agents stalled that long (``PIBTLabeler``)
     hard_start_capacity: int = 64  # most recent failures, drawn uniformly (a restart that fails again is added again)
+    stall_steps: int = 0  # > 0: the labeler's order for agents stalled that long (``PIBTLabeler``)
 
 
 @dataclass
