@@ -4,6 +4,7 @@ the curriculum advances from the collector's episodes."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from dcc_core.instances import CurriculumConfig, random_instance
@@ -213,6 +214,21 @@ def test_average_of_checkpoints_is_the_mean_of_their_weights(tmp_path):
     assert main(["average", str(tmp_path / "a.pt"), "--out", str(tmp_path / "x.pt")]) == 2  # one is not an average
 
 
+@pytest.mark.parametrize("flag, value, message", [
+    ("--hard-start-prob", "1.5", "--hard-start-prob must be within [0, 1], got 1.5"),
+    ("--curriculum-pass-rate", "-0.1", "--curriculum-pass-rate must be within [0, 1], got -0.1"),
+    ("--temperature", "0", "--temperature must be positive, got 0.0"),
+    ("--stall-steps", "-2", "--stall-steps must be >= 0, got -2"),
+    ("--lr", "nan", "--lr must be a finite number, got nan"),
+])
+def test_out_of_range_training_flag_is_a_one_line_error(tmp_path, capfd, flag, value, message):
+    from dcc_core.train.cli import main
+
+    assert main(["imitation", flag, value, "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert capfd.readouterr().err == f"dcc-train: error: {message}\n"
+    assert not (tmp_path / "runs").exists()  # refused before anything is written
+
+
 def test_compact_checkpoint_keeps_the_lr_schedule_position(tmp_path):
     from dcc_core.train.export import compact_checkpoint
 
@@ -230,8 +246,6 @@ def test_compact_checkpoint_keeps_the_lr_schedule_position(tmp_path):
 
 
 def test_an_interrupted_run_keeps_its_work_in_the_checkpoint(tmp_path, monkeypatch):
-    import pytest
-
     from dcc_core.train import imitation
 
     original = imitation.ImitationTrainer.collect

@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dcc_core.train.config import flag_name
+
 ALGORITHMS = ("imitation", "finetune", "apex")
 
 
@@ -44,11 +46,6 @@ def _flag_type(default: Any) -> Any:
     return str
 
 
-def _flag_name(path: str) -> str:
-    """``curriculum.max_agents`` -> ``--curriculum-max-agents``."""
-    return "--" + path.replace(".", "-").replace("_", "-")
-
-
 def _add_config_flags(parser: argparse.ArgumentParser, instance: Any, prefix: str = "") -> None:
     """One flag per field of the config ``instance`` (its values are the defaults shown)."""
     for f in dataclasses.fields(instance):
@@ -56,7 +53,7 @@ def _add_config_flags(parser: argparse.ArgumentParser, instance: Any, prefix: st
         if dataclasses.is_dataclass(default):
             _add_config_flags(parser, default, prefix + f.name + ".")
             continue
-        parser.add_argument(_flag_name(prefix + f.name), dest="cfg:" + prefix + f.name, type=_flag_type(default),
+        parser.add_argument(flag_name(prefix + f.name), dest="cfg:" + prefix + f.name, type=_flag_type(default),
                             default=argparse.SUPPRESS, metavar=f.name.upper(), help=f"default {default!r}")
 
 
@@ -71,7 +68,7 @@ def config_flags(config: Any, prefix: str = "", default: Any = None) -> list[str
             flags += config_flags(value, prefix + f.name + ".", base)
         elif value != base:
             text = ",".join(str(v) for v in value) if isinstance(value, tuple) else str(value)
-            flags += [_flag_name(prefix + f.name), text]
+            flags += [flag_name(prefix + f.name), text]
     return flags
 
 
@@ -189,6 +186,7 @@ def _run(args: argparse.Namespace) -> int:
     cls = _config_class(args.command)
     config = cfg.from_dict(cls, load_checkpoint(args.resume)["config"]) if args.resume else cls()
     config = _apply_overrides(config, args)
+    cfg.check(config)
     run_dir = args.runs_dir / config.name
     if args.command == "imitation":
         from dcc_core.train import imitation

@@ -8,6 +8,7 @@ the whole DCC network, then in-process Q-learning fine-tuning with the paper's l
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -151,6 +152,38 @@ class FinetuneConfig:
     ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (exported with --weights ema)
     replay: ReplayConfig = field(default_factory=lambda: ReplayConfig(capacity=16384, burn_in=8))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+
+# Fields that are shares or rates in [0, 1], and counts or divisors that must be positive; every other
+# number must be finite and >= 0 (no field of these configs takes a negative value).
+_UNIT_INTERVAL = {"pass_rate", "beta", "beta_start", "beta_end", "ema_decay", "gamma", "lr_gamma"}
+_POSITIVE = {"num_envs", "batch_size", "seq_len", "chunk_len", "capacity", "dataset_capacity", "num_threads",
+             "num_actors", "temperature", "imitation_temperature", "window", "size_step", "start_agents",
+             "start_size", "max_agents", "max_size", "hidden_size", "learn_len"}
+
+
+def flag_name(path: str) -> str:
+    """A field's command-line flag: ``curriculum.max_agents`` -> ``--curriculum-max-agents``."""
+    return "--" + path.replace(".", "-").replace("_", "-")
+
+
+def check(config: Any, prefix: str = "") -> None:
+    """ValueError naming the command-line flag of the first out-of-range field of ``config`` (nested too)."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        flag = flag_name(prefix + f.name)
+        if dataclasses.is_dataclass(value):
+            check(value, prefix + f.name + ".")
+        elif isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        elif not math.isfinite(value):
+            raise ValueError(f"{flag} must be a finite number, got {value}")
+        elif (f.name.endswith("_prob") or f.name in _UNIT_INTERVAL) and not 0 <= value <= 1:
+            raise ValueError(f"{flag} must be within [0, 1], got {value}")
+        elif f.name in _POSITIVE and value <= 0:
+            raise ValueError(f"{flag} must be positive, got {value}")
+        elif value < 0:
+            raise ValueError(f"{flag} must be >= 0, got {value}")
 
 
 def to_dict(config: Any) -> dict[str, Any]:
