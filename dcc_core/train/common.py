@@ -161,8 +161,11 @@ class Collector:
     rng: np.random.Generator
     slots: list[_EnvSlot] = field(default_factory=list)
     env_steps: int = 0
-    hard_starts: deque[tuple[Setting, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=deque)
+    hard_starts: deque[tuple[Setting, np.ndarray, np.ndarray, np.ndarray]] = field(init=False)
     """(setting, grid, configuration, goals) of recent failures, oldest first; not saved in checkpoints."""
+
+    def __post_init__(self) -> None:
+        self.hard_starts = deque(maxlen=self.config.hard_start_capacity)
 
     def _new_slot(self) -> _EnvSlot:
         if self.hard_starts and self.rng.random() < self.config.hard_start_prob:
@@ -196,9 +199,7 @@ class Collector:
         last_move = next((t for t in range(len(history) - 1, 0, -1)
                           if not np.array_equal(history[t], history[t - 1])), 0)
         start = history[max(0, last_move - self.config.hard_start_rewind)]
-        self.hard_starts.append((s.setting, s.world.grid, start, s.world.goals))
-        while len(self.hard_starts) > self.config.hard_start_capacity:
-            self.hard_starts.popleft()
+        self.hard_starts.append((s.setting, s.world.grid, start, s.world.goals))  # the oldest drops out
 
     @torch.no_grad()
     def step(self, net: DCCNet, expert_prob: float = 0.0, epsilons: np.ndarray | float = 0.0

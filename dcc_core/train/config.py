@@ -171,14 +171,15 @@ def check(config: Any, prefix: str = "") -> None:
     """ValueError naming the command-line flag of the first out-of-range field of ``config`` (nested too)."""
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
-        flag = flag_name(prefix + f.name)
         if dataclasses.is_dataclass(value):
             check(value, prefix + f.name + ".")
-        elif isinstance(value, bool) or not isinstance(value, int | float):
             continue
-        elif not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        flag = flag_name(prefix + f.name)
+        if not math.isfinite(value):
             raise ValueError(f"{flag} must be a finite number, got {value}")
-        elif (f.name.endswith("_prob") or f.name in _UNIT_INTERVAL) and not 0 <= value <= 1:
+        if (f.name.endswith("_prob") or f.name in _UNIT_INTERVAL) and not 0 <= value <= 1:
             raise ValueError(f"{flag} must be within [0, 1], got {value}")
         elif f.name in _POSITIVE and value <= 0:
             raise ValueError(f"{flag} must be positive, got {value}")
