@@ -97,3 +97,28 @@ def test_run_trains_logs_and_resumes_from_its_checkpoint(tmp_path, capsys):
     resumed = finetune.run(config, tmp_path / "run", resume=tmp_path / "run" / "checkpoint.pt")
     assert resumed.updates == 10 and resumed.counters.env_steps > first.counters.env_steps
     assert resumed.counters.wall_s > first.counters.wall_s
+
+
+def test_value_fit_moves_only_v_so_the_greedy_policy_stays_and_the_td_error_falls():
+    """The value-fit phase trains the state head alone (the dueling argmax ignores it) and its target copy
+    follows at once; repeated on one batch, the TD loss falls."""
+    config = _tiny_config()
+    config.value_fit_updates, config.heads_only_updates, config.value_fit_lr = 100, 0, 1e-2
+    trainer = FinetuneTrainer(config)
+    trainer.collect(40)
+    before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
+    batch = trainer.replay.sample(config.batch_size, config.learn_len)
+    from dcc_core.train.common import to_tensors, unroll
+
+    with torch.no_grad():
+        greedy_before = unroll(trainer.net, to_tensors(batch, "cpu")).argmax(-1)
+    losses = [trainer.learner.update(batch)[0]["td_loss"] for _ in range(100)]
+    after = trainer.net.state_dict()
+    changed = {k for k in after if not torch.equal(after[k], before[k])}
+    assert changed == {"state.weight", "state.bias"}
+    assert torch.equal(trainer.learner.target.state.bias, trainer.net.state.bias)
+    with torch.no_grad():
+        assert torch.equal(unroll(trainer.net, to_tensors(batch, "cpu")).argmax(-1), greedy_before)
+    assert losses[-1] < 0.8 * losses[0]
+    trainer.update()  # the first update after the phase trains the whole network
+    assert not torch.equal(trainer.net.state_dict()["adv.weight"], before["adv.weight"])

@@ -139,6 +139,12 @@ class FinetuneConfig:
     # Imitation leaves Q's level (the state head) untrained: fit the heads alone first, so the first large
     # TD errors do not wash through the encoder and the communication layers.
     heads_only_updates: int = 300
+    # Before that, fit the state (V) head alone to the return for this many updates, with its own Adam at
+    # value_fit_lr: the greedy policy is unchanged (the dueling argmax ignores V) while the TD error falls
+    # from the untrained level's to the return's own noise. At the fine-tune's lr (5e-5) the heads-only
+    # phase moves V's bias by ~0.015 in 300 updates, far short of returns around -2..+3.
+    value_fit_updates: int = 0
+    value_fit_lr: float = 3e-3
     frontier_prob: float = 0.25
     # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
     # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the

@@ -54,6 +54,7 @@ class FinetuneTrainer:
         self.learner = QLearner(net, c.gamma, c.replay.n_step, c.lr, c.lr_milestones, c.lr_gamma, c.grad_clip,
                                 c.target_update_interval, c.learn_agent0_only)
         self.learner.heads_only_updates = c.heads_only_updates
+        self.learner.value_fit_updates, self.learner.value_fit_lr = c.value_fit_updates, c.value_fit_lr
         self.learner.imitation_weight = c.imitation_weight
         self.learner.imitation_temperature = c.imitation_temperature
         self.learner.td_weight = c.td_weight

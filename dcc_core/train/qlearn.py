@@ -36,6 +36,13 @@ class QLearner:
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(lr_milestones), lr_gamma)
         self.updates = 0
         self.heads_only_updates = 0  # the first this-many updates train only the adv/state heads
+        # The first this-many updates fit only the state (V) head, with its own Adam at value_fit_lr, and
+        # bootstrap from the online V (the target copies the state head every update). The dueling head's
+        # argmax does not depend on V, so the greedy policy stays exactly the imitation's while Q's level,
+        # which cross-entropy never trains, is fitted to the return.
+        self.value_fit_updates = 0
+        self.value_fit_lr = 3e-3
+        self._value_optimizer: torch.optim.Adam | None = None
         self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
         self.td_weight = 1.0  # the TD loss's factor (the paper's loss is TD alone, factor 1)
         self.imitation_temperature = 0.1
@@ -66,16 +73,22 @@ class QLearner:
             imitation, _ = imitation_loss(q, tb.labels, mask, self.imitation_temperature)
             loss = loss + self.imitation_weight * imitation
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.updates < self.heads_only_updates:
-            for name, p in self.net.named_parameters():
-                if not name.startswith(("adv.", "state.")):
-                    p.grad = None  # Adam skips parameters without a gradient
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
-        self.optimizer.step()
-        self.scheduler.step()
+        value_fit = self.updates < self.value_fit_updates
+        if value_fit:
+            td_loss.backward()  # the imitation loss does not depend on V
+            grad_norm = self._fit_value()
+        else:
+            loss.backward()
+            heads_only = self.updates < self.value_fit_updates + self.heads_only_updates
+            if heads_only:
+                for name, p in self.net.named_parameters():
+                    if not name.startswith(("adv.", "state.")):
+                        p.grad = None  # Adam skips parameters without a gradient
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
+            self.optimizer.step()
+            self.scheduler.step()
         self.updates += 1
-        if self.updates % self.target_update_interval == 0:
+        if self.updates % self.target_update_interval == 0 or self.updates == self.value_fit_updates:
             self.sync_target()
         learn_len = batch.index.shape[1]
         window = slice(batch.burn_in, batch.burn_in + learn_len)
@@ -86,6 +99,18 @@ class QLearner:
                    "lr": self.optimizer.param_groups[0]["lr"]}
         return metrics, batch.index, td_abs
 
+    def _fit_value(self) -> torch.Tensor:
+        """One step of the state head alone; the target's state head follows it at once."""
+        params = list(self.net.state.parameters())
+        if self._value_optimizer is None:
+            self._value_optimizer = torch.optim.Adam(params, lr=self.value_fit_lr)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
+        self._value_optimizer.step()
+        for p in self.net.parameters():
+            p.grad = None
+        self.target.state.load_state_dict(self.net.state.state_dict())
+        return grad_norm
+
     def sync_target(self) -> None:
         self.target.load_state_dict(self.net.state_dict())
 
@@ -94,6 +119,8 @@ class QLearner:
                  "scheduler": self.scheduler.state_dict(), "updates": self.updates}
         if with_target:
             state["target"] = self.target.state_dict()
+        if self._value_optimizer is not None:
+            state["value_optimizer"] = self._value_optimizer.state_dict()
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -106,6 +133,9 @@ class QLearner:
             self.sync_target()
         if "optimizer" in state:
             self.optimizer.load_state_dict(state["optimizer"])
+        if "value_optimizer" in state:
+            self._value_optimizer = torch.optim.Adam(self.net.state.parameters(), lr=self.value_fit_lr)
+            self._value_optimizer.load_state_dict(state["value_optimizer"])
         if "scheduler" in state:
             self.scheduler.load_state_dict(state["scheduler"])
         else:
