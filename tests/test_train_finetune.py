@@ -101,9 +101,9 @@ def test_run_trains_logs_and_resumes_from_its_checkpoint(tmp_path, capsys):
 
 def test_value_fit_moves_only_v_so_the_greedy_policy_stays_and_the_td_error_falls():
     """The value-fit phase trains the state head alone (the dueling argmax ignores it) and its target copy
-    follows at once; repeated on one batch, the TD loss falls."""
+    follows at once; repeated on one batch, the TD loss falls. The heads-only phase follows, then the rest."""
     config = _tiny_config()
-    config.value_fit_updates, config.heads_only_updates, config.value_fit_lr = 100, 0, 1e-2
+    config.value_fit_updates, config.heads_only_updates, config.value_fit_lr = 100, 1, 1e-2
     trainer = FinetuneTrainer(config)
     trainer.collect(40)
     before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
@@ -120,5 +120,10 @@ def test_value_fit_moves_only_v_so_the_greedy_policy_stays_and_the_td_error_fall
     with torch.no_grad():
         assert torch.equal(unroll(trainer.net, to_tensors(batch, "cpu")).argmax(-1), greedy_before)
     assert losses[-1] < 0.8 * losses[0]
-    trainer.update()  # the first update after the phase trains the whole network
-    assert not torch.equal(trainer.net.state_dict()["adv.weight"], before["adv.weight"])
+    trainer.update()  # then the heads alone, the body frozen
+    after = trainer.net.state_dict()
+    assert {k for k in after if not torch.equal(after[k], before[k])} == {"state.weight", "state.bias",
+                                                                           "adv.weight", "adv.bias"}
+    trainer.update()  # then the whole network
+    after = trainer.net.state_dict()
+    assert sum(not torch.equal(after[k], before[k]) for k in after) > 4

@@ -35,7 +35,7 @@ class QLearner:
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(lr_milestones), lr_gamma)
         self.updates = 0
-        self.heads_only_updates = 0  # the first this-many updates train only the adv/state heads
+        self.heads_only_updates = 0  # the next this-many updates train only the adv/state heads
         # The first this-many updates fit only the state (V) head, with its own Adam at value_fit_lr, and
         # bootstrap from the online V (the target copies the state head every update). The dueling head's
         # argmax does not depend on V, so the greedy policy stays exactly the imitation's while Q's level,
@@ -62,6 +62,11 @@ class QLearner:
     def update(self, batch: SequenceBatch) -> tuple[dict[str, float], np.ndarray, np.ndarray]:
         """One gradient step; returns metrics and (priority slots, |TD|) for the replay."""
         self.net.train()
+        value_fit = self.updates < self.value_fit_updates
+        heads_only = not value_fit and self.updates < self.value_fit_updates + self.heads_only_updates
+        trained = ("state.",) if value_fit else ("adv.", "state.") if heads_only else ("",)
+        for name, p in self.net.named_parameters():
+            p.requires_grad_(name.startswith(trained))  # nothing is backpropagated through a frozen body
         tb = to_tensors(batch, self.device)
         td, mask, q = self.td_errors(tb)
         maskf = mask.to(td.dtype)
@@ -73,17 +78,11 @@ class QLearner:
             imitation, _ = imitation_loss(q, tb.labels, mask, self.imitation_temperature)
             loss = loss + self.imitation_weight * imitation
         self.optimizer.zero_grad(set_to_none=True)
-        value_fit = self.updates < self.value_fit_updates
         if value_fit:
             td_loss.backward()  # the imitation loss does not depend on V
             grad_norm = self._fit_value()
         else:
-            loss.backward()
-            heads_only = self.updates < self.value_fit_updates + self.heads_only_updates
-            if heads_only:
-                for name, p in self.net.named_parameters():
-                    if not name.startswith(("adv.", "state.")):
-                        p.grad = None  # Adam skips parameters without a gradient
+            loss.backward()  # Adam skips the frozen parameters: they have no gradient
             grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
             self.optimizer.step()
             self.scheduler.step()
@@ -106,8 +105,7 @@ class QLearner:
             self._value_optimizer = torch.optim.Adam(params, lr=self.value_fit_lr)
         grad_norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
         self._value_optimizer.step()
-        for p in self.net.parameters():
-            p.grad = None
+        self._value_optimizer.zero_grad(set_to_none=True)
         self.target.state.load_state_dict(self.net.state.state_dict())
         return grad_norm
 
