@@ -13,7 +13,7 @@ from dcc_core.train.finetune import FinetuneTrainer
 
 def _tiny_config() -> FinetuneConfig:
     return FinetuneConfig(num_envs=3, batch_size=4, learn_len=4, learning_starts=32, target_update_interval=3,
-                          heads_only_updates=1,
+                          value_fit_updates=0, heads_only_updates=1,
                           num_threads=1, replay=ReplayConfig(capacity=512, chunk_len=8, burn_in=2, n_step=2,
                                                              max_agents=3),
                           curriculum=CurriculumConfig(start_agents=2, start_size=10, max_agents=3, max_size=15))

@@ -130,22 +130,24 @@ class FinetuneConfig:
     target_update_interval: int = 500
     updates_per_collect: int = 2
     collect_steps: int = 16
-    total_updates: int = 50000
+    # The defaults are the recipe that shipped (session 8): 300 updates fitting V alone, then 340 of the dueling
+    # head alone, and stop. Past ~350 head updates success fell and requests rose in every run; training the
+    # whole network collapsed within a few hundred updates (models/dcc_policy.md).
+    total_updates: int = 640
     max_wall_s: float = 0.0
     checkpoint_interval_s: float = 240.0
     log_interval_s: float = 30.0
     num_threads: int = 2
     init_from: str | None = None  # checkpoint to start from (imitation weights)
-    # Imitation leaves Q's level (the state head) untrained: fit the heads alone first, so the first large
-    # TD errors do not wash through the encoder and the communication layers.
-    heads_only_updates: int = 300
-    # Before that, fit the state (V) head alone to the return for this many updates, with its own Adam at
-    # value_fit_lr: the greedy policy is unchanged (the dueling argmax ignores V) while the TD error falls
-    # from the untrained level's to the return's own noise. At the fine-tune's lr (5e-5) the heads-only
-    # phase moves V's bias by ~0.015 in 300 updates, far short of returns around -2..+3.
-    value_fit_updates: int = 0
+    # First fit the state (V) head alone to the return for this many updates, with its own Adam at
+    # value_fit_lr: the greedy policy is unchanged (the dueling argmax ignores V) while Q's level, which
+    # imitation never trains, is fitted. At the fine-tune's lr (5e-5) V's bias would move by ~0.015 in 300
+    # updates, far short of returns around -2..+3, and the level's TD errors would wash through the body.
+    value_fit_updates: int = 300
     value_fit_lr: float = 3e-3
-    frontier_prob: float = 0.25
+    # Then train the dueling head alone (the body frozen) for this many updates; the whole network after that.
+    heads_only_updates: int = 340
+    frontier_prob: float = 0.8  # as the imitation run that the shipped fine-tune started from
     # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
     # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the
     # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).
