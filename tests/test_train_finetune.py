@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from dcc_core.instances import CurriculumConfig
+from dcc_core.train.common import to_tensors, unroll
 from dcc_core.train.config import FinetuneConfig, ReplayConfig
 from dcc_core.train.finetune import FinetuneTrainer
 
@@ -108,8 +109,6 @@ def test_value_fit_moves_only_v_so_the_greedy_policy_stays_and_the_td_error_fall
     trainer.collect(40)
     before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
     batch = trainer.replay.sample(config.batch_size, config.learn_len)
-    from dcc_core.train.common import to_tensors, unroll
-
     with torch.no_grad():
         greedy_before = unroll(trainer.net, to_tensors(batch, "cpu")).argmax(-1)
     losses = [trainer.learner.update(batch)[0]["td_loss"] for _ in range(100)]

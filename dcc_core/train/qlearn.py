@@ -35,12 +35,10 @@ class QLearner:
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(lr_milestones), lr_gamma)
         self.updates = 0
-        self.heads_only_updates = 0  # the next this-many updates train only the adv/state heads
-        # The first this-many updates fit only the state (V) head, with its own Adam at value_fit_lr, and
-        # bootstrap from the online V (the target copies the state head every update). The dueling head's
-        # argmax does not depend on V, so the greedy policy stays exactly the imitation's while Q's level,
-        # which cross-entropy never trains, is fitted to the return.
+        # The first value_fit_updates fit only the state (V) head (its own Adam at value_fit_lr; the target's
+        # V follows every update), the next heads_only_updates only the dueling head (FinetuneConfig says why).
         self.value_fit_updates = 0
+        self.heads_only_updates = 0
         self.value_fit_lr = 3e-3
         self._value_optimizer: torch.optim.Adam | None = None
         self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
@@ -64,9 +62,9 @@ class QLearner:
         self.net.train()
         value_fit = self.updates < self.value_fit_updates
         heads_only = not value_fit and self.updates < self.value_fit_updates + self.heads_only_updates
-        trained = ("state.",) if value_fit else ("adv.", "state.") if heads_only else ("",)
+        trained = ("state.",) if value_fit else ("adv.", "state.") if heads_only else None
         for name, p in self.net.named_parameters():
-            p.requires_grad_(name.startswith(trained))  # nothing is backpropagated through a frozen body
+            p.requires_grad_(trained is None or name.startswith(trained))  # no backward through a frozen body
         tb = to_tensors(batch, self.device)
         td, mask, q = self.td_errors(tb)
         maskf = mask.to(td.dtype)
@@ -87,7 +85,7 @@ class QLearner:
             self.optimizer.step()
             self.scheduler.step()
         self.updates += 1
-        if self.updates % self.target_update_interval == 0 or self.updates == self.value_fit_updates:
+        if self.updates % self.target_update_interval == 0:
             self.sync_target()
         learn_len = batch.index.shape[1]
         window = slice(batch.burn_in, batch.burn_in + learn_len)
@@ -100,14 +98,18 @@ class QLearner:
 
     def _fit_value(self) -> torch.Tensor:
         """One step of the state head alone; the target's state head follows it at once."""
-        params = list(self.net.state.parameters())
-        if self._value_optimizer is None:
-            self._value_optimizer = torch.optim.Adam(params, lr=self.value_fit_lr)
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip)
-        self._value_optimizer.step()
-        self._value_optimizer.zero_grad(set_to_none=True)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.net.state.parameters(), self.grad_clip)
+        optimizer = self._value_adam()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
         self.target.state.load_state_dict(self.net.state.state_dict())
         return grad_norm
+
+    def _value_adam(self) -> torch.optim.Adam:
+        """The value fit's own Adam, made on first use (most runs never fit V alone)."""
+        if self._value_optimizer is None:
+            self._value_optimizer = torch.optim.Adam(self.net.state.parameters(), lr=self.value_fit_lr)
+        return self._value_optimizer
 
     def sync_target(self) -> None:
         self.target.load_state_dict(self.net.state_dict())
@@ -132,8 +134,7 @@ class QLearner:
         if "optimizer" in state:
             self.optimizer.load_state_dict(state["optimizer"])
         if "value_optimizer" in state:
-            self._value_optimizer = torch.optim.Adam(self.net.state.parameters(), lr=self.value_fit_lr)
-            self._value_optimizer.load_state_dict(state["value_optimizer"])
+            self._value_adam().load_state_dict(state["value_optimizer"])
         if "scheduler" in state:
             self.scheduler.load_state_dict(state["scheduler"])
         else:
