@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from dcc_core.instances import CurriculumConfig
-from dcc_core.train.common import to_tensors, unroll
+from dcc_core.train.common import margin_loss, to_tensors, unroll
 from dcc_core.train.config import FinetuneConfig, ReplayConfig
 from dcc_core.train.finetune import FinetuneTrainer
 
@@ -65,6 +65,38 @@ def test_imitation_anchor_adds_the_expert_cross_entropy_to_the_weighted_td_loss(
     plain = FinetuneTrainer(_tiny_config())
     plain.collect(10)
     assert not plain.collector.config.label_with_expert  # no anchor, no labelling cost
+
+
+def test_margin_loss_against_hand_computed_values():
+    q = torch.tensor([[[1.0, 0.5, 0.2, 0.0, -1.0],     # expert 0 leads by 0.5 >= margin 0.3: no loss
+                       [1.0, 0.9, 0.2, 0.0, -1.0]]])   # expert 1 trails 1.0 by 0.1: 1.0 + 0.3 - 0.9 = 0.4
+    labels = torch.tensor([[[0, 1]]]).reshape(1, 2)
+    learned = torch.tensor([[True, True]])
+    loss, mask = margin_loss(q, labels, learned, 0.3)
+    assert mask.tolist() == [[True, True]]
+    assert torch.isclose(loss, torch.tensor((0.0 + 0.4) / 2))
+    loss, _ = margin_loss(q, torch.tensor([[0, -1]]), learned, 0.6)  # unlabelled entries are left out
+    assert torch.isclose(loss, torch.tensor(0.1))  # 0.5 + 0.6 - 1.0
+
+
+def test_margin_anchor_replaces_the_cross_entropy_and_widens_the_experts_lead():
+    config = _tiny_config()
+    config.imitation_weight, config.imitation_margin, config.td_weight = 1.0, 0.5, 0.0
+    config.heads_only_updates, config.lr = 0, 1e-3
+    trainer = FinetuneTrainer(config)
+    trainer.collect(40)
+    batch = trainer.replay.sample(config.batch_size, config.learn_len)
+    tb = to_tensors(batch)
+    learned = tb.learn[:, :, None] & tb.agent_mask[:, None, :]
+    with torch.no_grad():
+        before, _ = margin_loss(unroll(trainer.net, tb), tb.labels, learned, 0.5)
+    metrics, _, _ = trainer.learner.update(batch)
+    assert np.isclose(metrics["imitation_loss"], float(before), rtol=1e-4)  # the margin loss, not the CE
+    for _ in range(20):
+        trainer.learner.update(batch)
+    with torch.no_grad():
+        after, _ = margin_loss(unroll(trainer.net, tb), tb.labels, learned, 0.5)
+    assert before > 0 and after < 0.5 * before
 
 
 def test_finetune_keeps_a_weight_average_that_resumes(tmp_path):

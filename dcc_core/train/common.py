@@ -63,6 +63,17 @@ def imitation_loss(q: torch.Tensor, labels: torch.Tensor, learned: torch.Tensor,
     return F.cross_entropy(q[mask] / temperature, labels[mask], reduction=reduction), mask
 
 
+def margin_loss(q: torch.Tensor, labels: torch.Tensor, learned: torch.Tensor,
+                margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """DQfD's large-margin loss ``max_a [Q(a) + margin * (a != a_E)] - Q(a_E)`` (Hester et al. 2018), mean over
+    the learned entries that have a label, and the mask it used: zero once the expert's action leads every
+    other by ``margin``, so it keeps the expert's ranking without fixing Q's level or its other gaps."""
+    mask = learned & (labels >= 0)
+    qm, label = q[mask], labels[mask]
+    bonus = torch.full_like(qm, margin).scatter(-1, label.unsqueeze(-1), 0.0)
+    return ((qm + bonus).max(-1).values - qm.gather(-1, label.unsqueeze(-1)).squeeze(-1)).mean(), mask
+
+
 def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:
     """Q values (B, W, n, 5) of every window step, with the actor's request masks replayed.
 

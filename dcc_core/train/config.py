@@ -153,6 +153,10 @@ class FinetuneConfig:
     # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).
     imitation_weight: float = 0.0
     imitation_temperature: float = 0.1
+    # > 0: the imitation term is DQfD's large-margin loss with this margin instead of the cross-entropy. It is zero
+    # wherever the expert's action already leads by the margin, so it leaves the return to set Q elsewhere, and it
+    # keeps a gap that masking one neighbour rarely closes (fewer requests).
+    imitation_margin: float = 0.0
     # The TD loss's factor (1 = the paper's loss). Anchored to the expert with factor 1, the TD loss (1-4, against
     # 0.1-0.3 for the imitation term) drove the gradient and lost the imitation's success after ~250 updates:
     # a small factor lets the return adjust the expert's ranking instead of replacing it.

@@ -57,6 +57,7 @@ class FinetuneTrainer:
         self.learner.value_fit_updates, self.learner.value_fit_lr = c.value_fit_updates, c.value_fit_lr
         self.learner.imitation_weight = c.imitation_weight
         self.learner.imitation_temperature = c.imitation_temperature
+        self.learner.imitation_margin = c.imitation_margin
         self.learner.td_weight = c.td_weight
         r = c.replay
         self.replay = PrioritizedSequenceReplay(r.capacity, r.chunk_len, r.burn_in, r.n_step, r.max_agents,

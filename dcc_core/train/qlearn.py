@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from dcc_core.model import DCCNet
-from dcc_core.train.common import TensorBatch, imitation_loss, to_tensors, unroll
+from dcc_core.train.common import TensorBatch, imitation_loss, margin_loss, to_tensors, unroll
 from dcc_core.train.replay import SequenceBatch, nstep_targets
 
 
@@ -44,6 +44,7 @@ class QLearner:
         self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
         self.td_weight = 1.0  # the TD loss's factor (the paper's loss is TD alone, factor 1)
         self.imitation_temperature = 0.1
+        self.imitation_margin = 0.0  # > 0: the imitation term is DQfD's large-margin loss instead of the cross-entropy
 
     def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """TD errors (B, W, n), the mask of learned (step, agent) entries, and the online Q (B, W, n, 5)."""
@@ -73,7 +74,10 @@ class QLearner:
         loss = self.td_weight * td_loss
         imitation = torch.zeros(())
         if self.imitation_weight > 0 and bool((mask & (tb.labels >= 0)).any()):
-            imitation, _ = imitation_loss(q, tb.labels, mask, self.imitation_temperature)
+            if self.imitation_margin > 0:
+                imitation, _ = margin_loss(q, tb.labels, mask, self.imitation_margin)
+            else:
+                imitation, _ = imitation_loss(q, tb.labels, mask, self.imitation_temperature)
             loss = loss + self.imitation_weight * imitation
         self.optimizer.zero_grad(set_to_none=True)
         if value_fit:
