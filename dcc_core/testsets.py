@@ -17,13 +17,16 @@ import io
 import pickle
 import re
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
+from dcc_core.expert import solve
 from dcc_core.instances import random_instance
-from dcc_core.world import instance_problem
+from dcc_core.world import default_max_steps, instance_problem
 
 Case = tuple[np.ndarray, np.ndarray, np.ndarray]
 GZIP_MAGIC = b"\x1f\x8b"
@@ -137,6 +140,32 @@ def generate(map_size: int, num_agents: int, density: float, num_cases: int, see
     return [random_instance(rng, map_size, num_agents, density) for _ in range(num_cases)]
 
 
+def unsolvable_cases(cases: Sequence[Case], max_cells: int = 60, time_limit_s: float = 20.0) -> list[int]:
+    """Indices of cases that no policy can solve within the episode limit, found where proof is cheap.
+
+    The generation rule (start and goal in one connected component) admits instances such as two agents in
+    a dead-end corridor that must pass each other. For each free component of at most ``max_cells`` cells
+    holding two or more agents, LaCAM (complete) searches that component's agents alone; ending without a
+    plan before its time limit proves the case unsolvable. Larger components are not searched (not proved
+    either way), so this is a lower bound on the unsolvable cases.
+    """
+    found = []
+    for index, (grid, starts, goals) in enumerate(cases):
+        labels, _ = ndimage.label(grid == 0)
+        group = labels[starts[:, 0], starts[:, 1]]
+        sizes = np.bincount(labels.ravel())
+        for label in np.unique(group):
+            members = np.flatnonzero(group == label)
+            if len(members) < 2 or sizes[label] > max_cells:
+                continue
+            started = time.perf_counter()
+            plan = solve(grid, starts[members], goals[members], default_max_steps(grid.shape[0]), time_limit_s)
+            if plan is None and time.perf_counter() - started < time_limit_s:
+                found.append(index)
+                break
+    return found
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -155,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--seed", type=int, required=True)
     gen.add_argument("--out", type=Path, required=True)
     gen.add_argument("--gzip", action="store_true", help="write .pth.gz (gzip-compressed pickle)")
-    check = commands.add_parser("check", help="validate test-set files and print what they hold")
+    check = commands.add_parser("check", help="validate test-set files and print what they hold, with the "
+                                "cases proved unsolvable (unsolvable_cases)")
     check.add_argument("files", type=Path, nargs="+")
     args = parser.parse_args(argv)
     try:
@@ -171,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                 grid, starts, _ = cases[0]
                 density = np.mean([case[0].mean() for case in cases])
                 print(f"{path}: {len(cases)} cases, {grid.shape[0]}x{grid.shape[1]}, {len(starts)} agents, "
-                      f"obstacle density {density:.3f}")
+                      f"obstacle density {density:.3f}, proved unsolvable: {unsolvable_cases(cases) or 'none'}")
     except (OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -183,7 +183,27 @@ def test_cli_generate_is_reproducible_and_check_reads_it(tmp_path: Path, capsys)
     assert len(cases) == 4 and cases[0][0].shape == (12, 12) and cases[0][1].shape == (3, 2)
     capsys.readouterr()
     assert testsets.main(["check", str(tmp_path / "a" / names[0])]) == 0
-    assert "4 cases, 12x12, 2 agents" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "4 cases, 12x12, 2 agents" in out and "proved unsolvable:" in out
+
+
+def test_unsolvable_cases_finds_agents_that_must_pass_in_a_dead_end() -> None:
+    # An isolated L-shaped corridor (2,0)-(3,0)-(3,1)-(3,2): agent 0 at (3,0) wants (3,1), agent 1 at (3,2)
+    # wants (2,0). On a path they cannot pass each other, so no plan exists however long the episode.
+    grid = np.ones((4, 4), dtype=np.int64)
+    grid[2, 0] = grid[3, 0] = grid[3, 1] = grid[3, 2] = 0
+    grid[0, :] = 0  # a second component with a third, free agent
+    stuck = (grid, np.array([[3, 0], [3, 2], [0, 0]]), np.array([[3, 1], [2, 0], [0, 3]]))
+    passable = (grid, np.array([[3, 0], [3, 2], [0, 0]]), np.array([[2, 0], [3, 1], [0, 3]]))  # no passing
+    assert testsets.unsolvable_cases([passable, stuck, passable]) == [1]
+    assert testsets.unsolvable_cases([stuck], max_cells=3) == []  # components over max_cells are not searched
+
+
+def test_project_sets_hold_the_unsolvable_cases_the_expert_fails() -> None:
+    # The expert's only failures on the project's 40x40 sets (success 0.995 at 4 agents, 0.990 at 64).
+    for agents, expected in ((4, [148]), (64, [9, 130])):
+        cases = testsets.load(DATA_DIR / testsets.testset_filename(40, agents, 0.3, compressed=True))
+        assert testsets.unsolvable_cases(cases) == expected
 
 
 def test_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:
