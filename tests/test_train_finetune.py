@@ -4,6 +4,7 @@ checkpoint (with its replay) resumes to the same next update."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from dcc_core.instances import CurriculumConfig
@@ -97,6 +98,24 @@ def test_margin_anchor_replaces_the_cross_entropy_and_widens_the_experts_lead():
     with torch.no_grad():
         after, _ = margin_loss(unroll(trainer.net, tb), tb.labels, learned, 0.5)
     assert before > 0 and after < 0.5 * before
+
+
+def test_large_teams_go_beyond_the_curriculum_without_counting_in_it():
+    config = _tiny_config()
+    config.large_team_prob, config.large_team_max, config.replay.max_agents = 1.0, 5, 5
+    trainer = FinetuneTrainer(config)
+    settings_before = list(trainer.curriculum.settings)
+    trainer.collect(300)  # past the 256-step limit: every first episode has ended
+    teams = {s.world.num_agents for s in trainer.collector.slots}
+    assert teams <= {3, 4, 5} and teams & {4, 5}  # beyond the largest unlocked team (2), up to 5
+    assert {s.setting[1] for s in trainer.collector.slots} == {10}  # the largest unlocked map
+    assert trainer.counters.episodes > 0
+    assert trainer.curriculum.settings == settings_before
+    assert all(len(h) == 0 for h in trainer.curriculum.history.values())  # nothing reported
+    assert np.isfinite(trainer.update()["loss"])
+    config.large_team_max = 6  # more agents than the replay holds
+    with pytest.raises(ValueError, match="--large-team-max"):
+        FinetuneTrainer(config)
 
 
 def test_finetune_keeps_a_weight_average_that_resumes(tmp_path):

@@ -134,6 +134,7 @@ class _EnvSlot:
     labeler: PIBTLabeler | None
     agent0_return: float = 0.0
     hard_start: bool = False
+    large_team: bool = False  # drawn beyond the curriculum (``CollectorConfig.large_team_prob``)
     history: list[np.ndarray] = field(default_factory=list)  # positions before each step
 
 
@@ -155,6 +156,10 @@ class CollectorConfig:
     hard_start_rewind: int = 16
     hard_start_capacity: int = 64  # most recent failures, drawn uniformly (a restart that fails again is added again)
     stall_steps: int = 0  # > 0: the labeler's order for agents stalled that long (``PIBTLabeler``)
+    # Chance that a new episode has a team beyond the curriculum's: uniform in (its largest team, large_team_max]
+    # agents on its largest map. The test sets go to 64 agents, the curriculum stops at 16.
+    large_team_prob: float = 0.0
+    large_team_max: int = 32
 
 
 @dataclass
@@ -183,6 +188,10 @@ class Collector:
             setting, grid, starts, goals = self.hard_starts[int(self.rng.integers(len(self.hard_starts)))]
             return self._slot(setting, grid, starts, goals, hard_start=True)
         settings = self.curriculum.settings
+        if self.config.large_team_prob > 0 and self.rng.random() < self.config.large_team_prob:
+            agents = int(self.rng.integers(max(a for a, _ in settings) + 1, self.config.large_team_max + 1))
+            size = max(size for _, size in settings)
+            return self._slot((agents, size), *random_instance(self.rng, size, agents), large_team=True)
         if self.config.frontier_prob > 0 and self.rng.random() < self.config.frontier_prob:
             # Unlock order is the list order, so the tail is the curriculum's frontier.
             newest = settings[-max(1, len(settings) // 4):]
@@ -193,7 +202,7 @@ class Collector:
         return self._slot(setting, *random_instance(self.rng, size, agents))
 
     def _slot(self, setting: Setting, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
-              hard_start: bool = False) -> _EnvSlot:
+              hard_start: bool = False, large_team: bool = False) -> _EnvSlot:
         world = MAPFWorld(grid, starts, goals, max_steps=self.config.episode_limit)
         # PIBT run alongside the rollout (its running priorities break oscillations): the DAgger labeler.
         labeler = None
@@ -202,7 +211,7 @@ class Collector:
                                   stall_steps=self.config.stall_steps)
         return _EnvSlot(world, setting, torch.zeros(world.num_agents, 256),
                         EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler,
-                        hard_start=hard_start)
+                        hard_start=hard_start, large_team=large_team)
 
     def _keep_hard_start(self, s: _EnvSlot) -> None:
         """Remember a failed episode's configuration ``hard_start_rewind`` steps before its last move."""
@@ -267,7 +276,8 @@ class Collector:
                     s.history.append(world.positions.copy())
                     self._keep_hard_start(s)
                 # A restarted failure is not a draw of its setting: it would bias the curriculum's pass rate.
-                if self.config.report_to_curriculum and not s.hard_start:
+                # A large team's setting is not one of the curriculum's.
+                if self.config.report_to_curriculum and not (s.hard_start or s.large_team):
                     self.curriculum.report(s.setting, bool(result.done))
                 self.slots[b] = self._new_slot()
         return chunks, stats

@@ -148,6 +148,10 @@ class FinetuneConfig:
     # Then train the dueling head alone (the body frozen) for this many updates; the whole network after that.
     heads_only_updates: int = 340
     frontier_prob: float = 0.8  # as the imitation run that the shipped fine-tune started from
+    # > 0: that share of episodes has a team beyond the curriculum's largest, uniform in (its largest team,
+    # large_team_max] agents on its largest map (replay.max_agents must hold them).
+    large_team_prob: float = 0.0
+    large_team_max: int = 32
     # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
     # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the
     # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).

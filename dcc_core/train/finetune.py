@@ -46,6 +46,9 @@ class FinetuneTrainer:
 
     def __init__(self, config: FinetuneConfig, save_replay: bool = False) -> None:
         self.config = c = config
+        if c.large_team_prob > 0 and not c.curriculum.max_agents < c.large_team_max <= c.replay.max_agents:
+            raise ValueError(f"--large-team-max must exceed --curriculum-max-agents ({c.curriculum.max_agents}) and "
+                             f"fit --replay-max-agents ({c.replay.max_agents}), got {c.large_team_max}")
         torch.set_num_threads(c.num_threads)
         torch.manual_seed(c.seed)
         self.rng = np.random.default_rng(c.seed)
@@ -65,7 +68,9 @@ class FinetuneTrainer:
         self.curriculum = Curriculum(c.curriculum)
         self.collector = Collector(CollectorConfig(c.num_envs, r.chunk_len, r.burn_in, r.n_step, c.comm_mode,
                                                    label_with_expert=c.imitation_weight > 0,
-                                                   frontier_prob=c.frontier_prob),
+                                                   frontier_prob=c.frontier_prob,
+                                                   large_team_prob=c.large_team_prob,
+                                                   large_team_max=c.large_team_max),
                                    self.curriculum, self.rng)
         self.epsilons = epsilon_ladder(c.epsilon_base, c.epsilon_alpha, c.num_envs)
         self.ema = WeightAverage(self.net, c.ema_decay) if c.ema_decay > 0 else None
