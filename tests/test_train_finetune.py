@@ -113,6 +113,8 @@ def test_large_teams_go_beyond_the_curriculum_without_counting_in_it():
     assert trainer.curriculum.settings == settings_before
     assert all(len(h) == 0 for h in trainer.curriculum.history.values())  # nothing reported
     assert np.isfinite(trainer.update()["loss"])
+    config.hard_start_prob = 0.25
+    assert FinetuneTrainer(config).collector.config.hard_start_prob == 0.25  # restarts of failures, as imitation's
     config.large_team_max = 6  # more agents than the replay holds
     with pytest.raises(ValueError, match="--large-team-max"):
         FinetuneTrainer(config)

@@ -368,6 +368,22 @@ class Counters:
     hard_starts: int = 0  # episodes that restarted a failure (``CollectorConfig.hard_start_prob``)
     hard_starts_solved: int = 0
 
+    def count(self, env_steps: int, stats: list[EpisodeStat]) -> list[tuple[bool, int]]:
+        """Add one collector step; return (success, steps) of its fresh episodes for the progress line (a
+        restarted failure is harder than a fresh episode, so it is left out of that success rate)."""
+        self.env_steps += env_steps
+        self.episodes += len(stats)
+        self.hard_starts += sum(st.hard_start for st in stats)
+        self.hard_starts_solved += sum(st.hard_start and st.success for st in stats)
+        return [(st.success, st.steps) for st in stats if not st.hard_start]
+
+
+def restarts(counters: Counters) -> str:
+    """The progress line's restarted failures and how many were solved; empty when none were drawn."""
+    if not counters.hard_starts:
+        return ""
+    return f" restarts {counters.hard_starts} ({counters.hard_starts_solved / counters.hard_starts:.0%} solved)"
+
 
 class LoopConfig(Protocol):
     """The loop's part of ``ImitationConfig`` and ``FinetuneConfig``."""

@@ -152,6 +152,9 @@ class FinetuneConfig:
     # large_team_max] agents on its largest map (replay.max_agents must hold them).
     large_team_prob: float = 0.0
     large_team_max: int = 32
+    # > 0: that share of episodes restarts a recent failure shortly before it stalled (as ImitationConfig's), so
+    # the return of escaping a deadlock is sampled more often than fresh episodes reach one.
+    hard_start_prob: float = 0.0
     # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
     # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the
     # expert's ranking keeps it from collapsing (a plain fine-tune lost 40 points of success in 500 updates).

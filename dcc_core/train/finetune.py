@@ -23,6 +23,7 @@ from dcc_core.train.common import (
     Counters,
     WeightAverage,
     load_checkpoint,
+    restarts,
     retune_curriculum,
     rng_state,
     save_atomic,
@@ -70,7 +71,8 @@ class FinetuneTrainer:
                                                    label_with_expert=c.imitation_weight > 0,
                                                    frontier_prob=c.frontier_prob,
                                                    large_team_prob=c.large_team_prob,
-                                                   large_team_max=c.large_team_max),
+                                                   large_team_max=c.large_team_max,
+                                                   hard_start_prob=c.hard_start_prob),
                                    self.curriculum, self.rng)
         self.epsilons = epsilon_ladder(c.epsilon_base, c.epsilon_alpha, c.num_envs)
         self.ema = WeightAverage(self.net, c.ema_decay) if c.ema_decay > 0 else None
@@ -95,9 +97,7 @@ class FinetuneTrainer:
             chunks, stats = self.collector.step(self.net, epsilons=self.epsilons)
             for chunk in chunks:
                 self.replay.add(chunk)
-            self.counters.env_steps += self.config.num_envs
-            self.counters.episodes += len(stats)
-            self.recent += [(s.success, s.steps) for s in stats]
+            self.recent += self.counters.count(self.config.num_envs, stats)
 
     def update(self) -> dict[str, float]:
         batch = self.replay.sample(self.config.batch_size, self.config.learn_len)
@@ -108,7 +108,7 @@ class FinetuneTrainer:
         return metrics
 
     def progress(self, metrics: dict[str, float]) -> str:
-        return f"td {metrics['td_abs']:.3f} imitation {metrics['imitation_loss']:.3f}"
+        return f"td {metrics['td_abs']:.3f} imitation {metrics['imitation_loss']:.3f}" + restarts(self.counters)
 
     def save(self, path: Path) -> None:
         save_atomic(self.state_dict(self.save_replay), path)

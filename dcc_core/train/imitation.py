@@ -28,6 +28,7 @@ from dcc_core.train.common import (
     WeightAverage,
     imitation_loss,
     load_checkpoint,
+    restarts,
     retune_curriculum,
     rng_state,
     save_atomic,
@@ -83,12 +84,7 @@ class ImitationTrainer:
             chunks, stats = self.collector.step(self.net, expert_prob=self.expert_prob())
             for chunk in chunks:
                 self.dataset.add(chunk)
-            self.counters.env_steps += self.config.num_envs
-            self.counters.episodes += len(stats)
-            self.counters.hard_starts += sum(st.hard_start for st in stats)
-            self.counters.hard_starts_solved += sum(st.hard_start and st.success for st in stats)
-            # The progress line's success stays a measure of fresh episodes; restarted failures are harder.
-            self.recent += [(st.success, st.steps) for st in stats if not st.hard_start]
+            self.recent += self.counters.count(self.config.num_envs, stats)
 
     def buffer_size(self) -> int:
         return len(self.dataset)
@@ -125,11 +121,7 @@ class ImitationTrainer:
                 "beta": self.expert_prob()}
 
     def progress(self, metrics: dict[str, float]) -> str:
-        line = f"acc {metrics['accuracy']:.3f} beta {metrics['beta']:.2f}"
-        if self.config.hard_start_prob > 0:
-            c = self.counters
-            line += f" restarts {c.hard_starts} ({c.hard_starts_solved / max(1, c.hard_starts):.0%} solved)"
-        return line
+        return f"acc {metrics['accuracy']:.3f} beta {metrics['beta']:.2f}" + restarts(self.counters)
 
     def current_lr(self) -> float:
         """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` from this run's start."""
