@@ -149,11 +149,12 @@ class FinetuneConfig:
     heads_only_updates: int = 340
     frontier_prob: float = 0.8  # as the imitation run that the shipped fine-tune started from
     # > 0: that share of episodes has a team beyond the curriculum's largest, uniform in (its largest team,
-    # large_team_max] agents on its largest map (replay.max_agents must hold them).
+    # large_team_max] agents on its largest map (replay.max_agents must hold them). Session 9: one run at 0.5 gave
+    # the best validation checkpoint, one at 0.3 fell below the recipe; within the spread between seeds.
     large_team_prob: float = 0.0
     large_team_max: int = 32
     # > 0: that share of episodes restarts a recent failure shortly before it stalled (as ImitationConfig's), so
-    # the return of escaping a deadlock is sampled more often than fresh episodes reach one.
+    # the return of escaping a deadlock is sampled more often than fresh episodes reach one. Session 9: 0.3 hurt.
     hard_start_prob: float = 0.0
     # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
     # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the
@@ -161,8 +162,8 @@ class FinetuneConfig:
     imitation_weight: float = 0.0
     imitation_temperature: float = 0.1
     # > 0: the imitation term is DQfD's large-margin loss with this margin instead of the cross-entropy. It is zero
-    # wherever the expert's action already leads by the margin, so it leaves the return to set Q elsewhere, and it
-    # keeps a gap that masking one neighbour rarely closes (fewer requests).
+    # wherever the expert's action already leads by the margin, so it leaves the return to set Q elsewhere.
+    # Session 9: at 0.2 it slowed the decline after the heads-only window but did not raise the window's best.
     imitation_margin: float = 0.0
     # The TD loss's factor (1 = the paper's loss). Anchored to the expert with factor 1, the TD loss (1-4, against
     # 0.1-0.3 for the imitation term) drove the gradient and lost the imitation's success after ~250 updates:
