@@ -190,7 +190,7 @@ class Collector:
         settings = self.curriculum.settings
         if self.config.large_team_prob > 0 and self.rng.random() < self.config.large_team_prob:
             agents = int(self.rng.integers(max(a for a, _ in settings) + 1, self.config.large_team_max + 1))
-            size = max(size for _, size in settings)
+            size = max(s for _, s in settings)
             return self._slot((agents, size), *random_instance(self.rng, size, agents), large_team=True)
         if self.config.frontier_prob > 0 and self.rng.random() < self.config.frontier_prob:
             # Unlock order is the list order, so the tail is the curriculum's frontier.
