@@ -377,12 +377,11 @@ class Counters:
         self.hard_starts_solved += sum(st.hard_start and st.success for st in stats)
         return [(st.success, st.steps) for st in stats if not st.hard_start]
 
-
-def restarts(counters: Counters) -> str:
-    """The progress line's restarted failures and how many were solved; empty when none were drawn."""
-    if not counters.hard_starts:
-        return ""
-    return f" restarts {counters.hard_starts} ({counters.hard_starts_solved / counters.hard_starts:.0%} solved)"
+    def restarts(self) -> str:
+        """The progress line's restarted failures and how many were solved; empty when none were drawn."""
+        if not self.hard_starts:
+            return ""
+        return f" restarts {self.hard_starts} ({self.hard_starts_solved / self.hard_starts:.0%} solved)"
 
 
 class LoopConfig(Protocol):

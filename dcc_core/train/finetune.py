@@ -23,7 +23,6 @@ from dcc_core.train.common import (
     Counters,
     WeightAverage,
     load_checkpoint,
-    restarts,
     retune_curriculum,
     rng_state,
     save_atomic,
@@ -108,7 +107,7 @@ class FinetuneTrainer:
         return metrics
 
     def progress(self, metrics: dict[str, float]) -> str:
-        return f"td {metrics['td_abs']:.3f} imitation {metrics['imitation_loss']:.3f}" + restarts(self.counters)
+        return f"td {metrics['td_abs']:.3f} imitation {metrics['imitation_loss']:.3f}" + self.counters.restarts()
 
     def save(self, path: Path) -> None:
         save_atomic(self.state_dict(self.save_replay), path)

@@ -28,7 +28,6 @@ from dcc_core.train.common import (
     WeightAverage,
     imitation_loss,
     load_checkpoint,
-    restarts,
     retune_curriculum,
     rng_state,
     save_atomic,
@@ -121,7 +120,7 @@ class ImitationTrainer:
                 "beta": self.expert_prob()}
 
     def progress(self, metrics: dict[str, float]) -> str:
-        return f"acc {metrics['accuracy']:.3f} beta {metrics['beta']:.2f}" + restarts(self.counters)
+        return f"acc {metrics['accuracy']:.3f} beta {metrics['beta']:.2f}" + self.counters.restarts()
 
     def current_lr(self) -> float:
         """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` from this run's start."""
