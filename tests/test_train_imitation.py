@@ -214,17 +214,18 @@ def test_average_of_checkpoints_is_the_mean_of_their_weights(tmp_path):
     assert main(["average", str(tmp_path / "a.pt"), "--out", str(tmp_path / "x.pt")]) == 2  # one is not an average
 
 
-@pytest.mark.parametrize("flag, value, message", [
-    ("--hard-start-prob", "1.5", "--hard-start-prob must be within [0, 1], got 1.5"),
-    ("--curriculum-pass-rate", "-0.1", "--curriculum-pass-rate must be within [0, 1], got -0.1"),
-    ("--temperature", "0", "--temperature must be positive, got 0.0"),
-    ("--stall-steps", "-2", "--stall-steps must be >= 0, got -2"),
-    ("--lr", "nan", "--lr must be a finite number, got nan"),
+@pytest.mark.parametrize("flags, message", [
+    ("--hard-start-prob 1.5", "--hard-start-prob must be within [0, 1], got 1.5"),
+    ("--curriculum-pass-rate -0.1", "--curriculum-pass-rate must be within [0, 1], got -0.1"),
+    ("--temperature 0", "--temperature must be positive, got 0.0"),
+    ("--stall-steps -2", "--stall-steps must be >= 0, got -2"),
+    ("--lr nan", "--lr must be a finite number, got nan"),
+    ("--large-team-prob 0.5 --large-team-max 12", "--large-team-max must exceed --curriculum-max-agents (16), got 12"),
 ])
-def test_out_of_range_training_flag_is_a_one_line_error(tmp_path, capfd, flag, value, message):
+def test_out_of_range_training_flag_is_a_one_line_error(tmp_path, capfd, flags, message):
     from dcc_core.train.cli import main
 
-    assert main(["imitation", flag, value, "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert main(["imitation", *flags.split(), "--runs-dir", str(tmp_path / "runs")]) == 2
     assert capfd.readouterr().err == f"dcc-train: error: {message}\n"
     assert not (tmp_path / "runs").exists()  # refused before anything is written
 
@@ -322,3 +323,20 @@ def test_prioritized_dataset_samples_in_proportion_to_the_imitation_loss():
     # Sampling follows the new priorities: a slot now holds (its loss) / (sum of all) of the mass.
     slots, prob = trainer.dataset.sample_slots(8)
     np.testing.assert_allclose(prob, tree.values(slots) / tree.total)
+
+
+def test_imitation_labels_large_teams_beyond_the_curriculum_and_learns_from_them():
+    config = _tiny_config(large_team_prob=1.0, large_team_max=5)
+    config.curriculum.max_agents = 2
+    trainer = ImitationTrainer(config)
+    assert trainer.dataset.max_agents == 5  # sized for the large teams, not the curriculum's 2
+    settings_before = list(trainer.curriculum.settings)
+    trainer.collect(300)  # past the 256-step limit: every first episode has ended
+    teams = {s.world.num_agents for s in trainer.collector.slots}
+    assert teams <= {3, 4, 5} and teams & {4, 5}  # beyond the largest unlocked team (2), up to 5
+    assert trainer.counters.episodes > 0 and trainer.curriculum.settings == settings_before
+    batch = trainer.dataset.sample(config.batch_size, config.seq_len)
+    assert batch.agent_mask.sum(-1).min() >= 3  # only large teams were drawn: their labelled steps are learned
+    assert np.isfinite(trainer.update()["loss"])
+    with pytest.raises(ValueError, match="--large-team-max must exceed --curriculum-max-agents"):
+        ImitationTrainer(_tiny_config(large_team_prob=0.5, large_team_max=16))  # not beyond the curriculum's 16

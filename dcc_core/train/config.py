@@ -103,6 +103,10 @@ class ImitationConfig:
     num_threads: int = 2
     frontier_prob: float = 0.5  # half the episodes from the newest unlocked settings: reach 16 agents sooner
     hard_start_prob: float = 0.0  # > 0: that share of episodes restarts a recent failure shortly before it stalled
+    # > 0: that share of episodes has a team beyond the curriculum's largest, uniform in (its largest team,
+    # large_team_max] agents on its largest map, labelled by the expert like the rest (the dataset is sized for them).
+    large_team_prob: float = 0.0
+    large_team_max: int = 32
     stall_steps: int = 0  # > 0: label agents stalled that long off goal with an order they can observe
     # The expert drives early episodes, so the learner meets the big settings sooner with a short window.
     curriculum: CurriculumConfig = field(default_factory=lambda: CurriculumConfig(window=20, pass_rate=0.8))
@@ -205,6 +209,19 @@ def check(config: Any, prefix: str = "") -> None:
             raise ValueError(f"{flag} must be positive, got {value}")
         elif value < 0:
             raise ValueError(f"{flag} must be >= 0, got {value}")
+    check_large_teams(config)
+
+
+def check_large_teams(config: Any) -> None:
+    """ValueError unless ``large_team_max`` exceeds the curriculum's largest team and fits the replay (if any)."""
+    if getattr(config, "large_team_prob", 0.0) <= 0:
+        return
+    replay = getattr(config, "replay", None)
+    room = replay.max_agents if replay is not None else config.large_team_max
+    if not config.curriculum.max_agents < config.large_team_max <= room:
+        fits = f" and fit --replay-max-agents ({room})" if replay is not None else ""
+        raise ValueError(f"--large-team-max must exceed --curriculum-max-agents ({config.curriculum.max_agents})"
+                         f"{fits}, got {config.large_team_max}")
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -29,7 +29,7 @@ from dcc_core.train.common import (
     set_rng_state,
     train_loop,
 )
-from dcc_core.train.config import FinetuneConfig, to_dict
+from dcc_core.train.config import FinetuneConfig, check_large_teams, to_dict
 from dcc_core.train.qlearn import QLearner
 from dcc_core.train.replay import PrioritizedSequenceReplay
 
@@ -46,9 +46,7 @@ class FinetuneTrainer:
 
     def __init__(self, config: FinetuneConfig, save_replay: bool = False) -> None:
         self.config = c = config
-        if c.large_team_prob > 0 and not c.curriculum.max_agents < c.large_team_max <= c.replay.max_agents:
-            raise ValueError(f"--large-team-max must exceed --curriculum-max-agents ({c.curriculum.max_agents}) and "
-                             f"fit --replay-max-agents ({c.replay.max_agents}), got {c.large_team_max}")
+        check_large_teams(c)
         torch.set_num_threads(c.num_threads)
         torch.manual_seed(c.seed)
         self.rng = np.random.default_rng(c.seed)

@@ -36,7 +36,7 @@ from dcc_core.train.common import (
     train_loop,
     unroll,
 )
-from dcc_core.train.config import ImitationConfig, from_dict, to_dict
+from dcc_core.train.config import ImitationConfig, check_large_teams, from_dict, to_dict
 from dcc_core.train.replay import PrioritizedSequenceReplay, SequenceBatch
 
 
@@ -47,6 +47,7 @@ class ImitationTrainer:
 
     def __init__(self, config: ImitationConfig, save_dataset: bool = False) -> None:
         self.config = config
+        check_large_teams(config)
         torch.set_num_threads(config.num_threads)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
@@ -57,11 +58,13 @@ class ImitationTrainer:
         self.curriculum = Curriculum(config.curriculum)
         self.dataset = PrioritizedSequenceReplay(
             capacity=config.dataset_capacity, chunk_len=config.seq_len, burn_in=config.burn_in, n_step=0,
-            max_agents=config.curriculum.max_agents, alpha=config.priority_alpha, beta=0.0, seed=config.seed)
+            max_agents=max(config.curriculum.max_agents, config.large_team_max if config.large_team_prob > 0 else 0),
+            alpha=config.priority_alpha, beta=0.0, seed=config.seed)
         self.collector = Collector(
             CollectorConfig(num_envs=config.num_envs, chunk_len=config.seq_len, burn_in=config.burn_in,
                             n_step=0, comm_mode=config.comm_mode, label_with_expert=True,
                             frontier_prob=config.frontier_prob, hard_start_prob=config.hard_start_prob,
+                            large_team_prob=config.large_team_prob, large_team_max=config.large_team_max,
                             stall_steps=config.stall_steps),
             self.curriculum, self.rng)
         self.updates = 0
