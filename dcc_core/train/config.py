@@ -216,12 +216,12 @@ def check_large_teams(config: Any) -> None:
     """ValueError unless ``large_team_max`` exceeds the curriculum's largest team and fits the replay (if any)."""
     if getattr(config, "large_team_prob", 0.0) <= 0:
         return
-    replay = getattr(config, "replay", None)
-    room = replay.max_agents if replay is not None else config.large_team_max
-    if not config.curriculum.max_agents < config.large_team_max <= room:
-        fits = f" and fit --replay-max-agents ({room})" if replay is not None else ""
+    replay = getattr(config, "replay", None)  # imitation's dataset is sized for the large teams instead
+    fits = replay is None or config.large_team_max <= replay.max_agents
+    if not (config.curriculum.max_agents < config.large_team_max and fits):
+        room = f" and fit --replay-max-agents ({replay.max_agents})" if replay is not None else ""
         raise ValueError(f"--large-team-max must exceed --curriculum-max-agents ({config.curriculum.max_agents})"
-                         f"{fits}, got {config.large_team_max}")
+                         f"{room}, got {config.large_team_max}")
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -58,7 +58,7 @@ class ImitationTrainer:
         self.curriculum = Curriculum(config.curriculum)
         self.dataset = PrioritizedSequenceReplay(
             capacity=config.dataset_capacity, chunk_len=config.seq_len, burn_in=config.burn_in, n_step=0,
-            max_agents=max(config.curriculum.max_agents, config.large_team_max if config.large_team_prob > 0 else 0),
+            max_agents=config.large_team_max if config.large_team_prob > 0 else config.curriculum.max_agents,
             alpha=config.priority_alpha, beta=0.0, seed=config.seed)
         self.collector = Collector(
             CollectorConfig(num_envs=config.num_envs, chunk_len=config.seq_len, burn_in=config.burn_in,
