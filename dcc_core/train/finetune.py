@@ -53,13 +53,11 @@ class FinetuneTrainer:
         net = DCCNet()
         net.obs_encoder.to(memory_format=torch.channels_last)
         self.learner = QLearner(net, c.gamma, c.replay.n_step, c.lr, c.lr_milestones, c.lr_gamma, c.grad_clip,
-                                c.target_update_interval, c.learn_agent0_only)
-        self.learner.heads_only_updates = c.heads_only_updates
-        self.learner.value_fit_updates, self.learner.value_fit_lr = c.value_fit_updates, c.value_fit_lr
-        self.learner.imitation_weight = c.imitation_weight
-        self.learner.imitation_temperature = c.imitation_temperature
-        self.learner.imitation_margin = c.imitation_margin
-        self.learner.td_weight = c.td_weight
+                                c.target_update_interval, c.learn_agent0_only,
+                                value_fit_updates=c.value_fit_updates, value_fit_lr=c.value_fit_lr,
+                                heads_only_updates=c.heads_only_updates, imitation_weight=c.imitation_weight,
+                                imitation_temperature=c.imitation_temperature,
+                                imitation_margin=c.imitation_margin, td_weight=c.td_weight)
         r = c.replay
         self.replay = PrioritizedSequenceReplay(r.capacity, r.chunk_len, r.burn_in, r.n_step, r.max_agents,
                                                 r.hidden_size, r.alpha, r.beta, r.priority_eps, seed=c.seed)

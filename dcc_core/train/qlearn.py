@@ -23,7 +23,9 @@ from dcc_core.train.replay import SequenceBatch, nstep_targets
 class QLearner:
     def __init__(self, net: DCCNet, gamma: float, n_step: int, lr: float, lr_milestones: tuple[int, ...],
                  lr_gamma: float, grad_clip: float, target_update_interval: int, learn_agent0_only: bool,
-                 device: torch.device | str = "cpu") -> None:
+                 device: torch.device | str = "cpu", *, value_fit_updates: int = 0, value_fit_lr: float = 3e-3,
+                 heads_only_updates: int = 0, imitation_weight: float = 0.0, imitation_temperature: float = 0.1,
+                 imitation_margin: float = 0.0, td_weight: float = 1.0) -> None:
         self.device = torch.device(device)
         self.net = net.to(self.device)
         self.target = copy.deepcopy(self.net).eval()
@@ -37,14 +39,13 @@ class QLearner:
         self.updates = 0
         # The first value_fit_updates fit only the state (V) head (its own Adam at value_fit_lr; the target's
         # V follows every update), the next heads_only_updates only the dueling head (FinetuneConfig says why).
-        self.value_fit_updates = 0
-        self.heads_only_updates = 0
-        self.value_fit_lr = 3e-3
+        self.value_fit_updates, self.value_fit_lr = value_fit_updates, value_fit_lr
+        self.heads_only_updates = heads_only_updates
         self._value_optimizer: torch.optim.Adam | None = None
-        self.imitation_weight = 0.0  # > 0: DQfD-style cross-entropy on the expert's labels added to the TD loss
-        self.td_weight = 1.0  # the TD loss's factor (the paper's loss is TD alone, factor 1)
-        self.imitation_temperature = 0.1
-        self.imitation_margin = 0.0  # > 0: the imitation term is DQfD's large-margin loss instead of the cross-entropy
+        self.imitation_weight = imitation_weight  # > 0: DQfD-style expert term added to the TD loss
+        self.imitation_temperature = imitation_temperature
+        self.imitation_margin = imitation_margin  # > 0: that term is DQfD's large-margin loss, not the cross-entropy
+        self.td_weight = td_weight  # the TD loss's factor (the paper's loss is TD alone, factor 1)
 
     def td_errors(self, tb: TensorBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """TD errors (B, W, n), the mask of learned (step, agent) entries, and the online Q (B, W, n, 5)."""
