@@ -209,10 +209,10 @@ def check(config: Any, prefix: str = "") -> None:
             raise ValueError(f"{flag} must be positive, got {value}")
         elif value < 0:
             raise ValueError(f"{flag} must be >= 0, got {value}")
-    check_large_teams(config)
+    _check_large_teams(config)
 
 
-def check_large_teams(config: Any) -> None:
+def _check_large_teams(config: Any) -> None:
     """ValueError unless ``large_team_max`` exceeds the curriculum's largest team and fits the replay (if any)."""
     if getattr(config, "large_team_prob", 0.0) <= 0:
         return

@@ -29,7 +29,7 @@ from dcc_core.train.common import (
     set_rng_state,
     train_loop,
 )
-from dcc_core.train.config import FinetuneConfig, check_large_teams, to_dict
+from dcc_core.train.config import FinetuneConfig, check, to_dict
 from dcc_core.train.qlearn import QLearner
 from dcc_core.train.replay import PrioritizedSequenceReplay
 
@@ -46,7 +46,7 @@ class FinetuneTrainer:
 
     def __init__(self, config: FinetuneConfig, save_replay: bool = False) -> None:
         self.config = c = config
-        check_large_teams(c)
+        check(c)  # trainers built from Python get the CLI's range checks too
         torch.set_num_threads(c.num_threads)
         torch.manual_seed(c.seed)
         self.rng = np.random.default_rng(c.seed)

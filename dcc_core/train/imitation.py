@@ -36,7 +36,7 @@ from dcc_core.train.common import (
     train_loop,
     unroll,
 )
-from dcc_core.train.config import ImitationConfig, check_large_teams, from_dict, to_dict
+from dcc_core.train.config import ImitationConfig, check, from_dict, to_dict
 from dcc_core.train.replay import PrioritizedSequenceReplay, SequenceBatch
 
 
@@ -47,7 +47,7 @@ class ImitationTrainer:
 
     def __init__(self, config: ImitationConfig, save_dataset: bool = False) -> None:
         self.config = config
-        check_large_teams(config)
+        check(config)  # trainers built from Python get the CLI's range checks too
         torch.set_num_threads(config.num_threads)
         torch.manual_seed(config.seed)
         self.rng = np.random.default_rng(config.seed)
