@@ -325,7 +325,8 @@ def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = 
              close: Callable[[Node], None] | None = None) -> int:
     """The shared `main` of the dcc_ros nodes: a node that refuses its parameters exits 2 with one line
     on stderr; Ctrl-C / SIGTERM end the spin; `close` always runs (files flushed, records written).
-    Every node takes the `executor` parameter (see `make_executor`)."""
+    Every node takes the `executor` parameter (see `make_executor`); a node's `exit_code` attribute, if it
+    has one, is the process's exit status."""
     rclpy.init(args=argv)
     try:
         node = make_node()
@@ -345,4 +346,4 @@ def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = 
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return int(getattr(node, "exit_code", 0))

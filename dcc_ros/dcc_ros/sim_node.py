@@ -148,6 +148,7 @@ class SimNode(Node):
         self.lost: set[int] = set()
         self.step_started = 0.0
         self.finished = False
+        self.exit_code = 0  # run_node's exit status: 3 when the episode never started
         self.created = time.monotonic()
         self.map_pub.publish(self._occupancy_grid())
         self.goals_pub.publish(self._pose_array(self.world.goals))
@@ -162,20 +163,36 @@ class SimNode(Node):
                                "waiting for the agents")
 
     # --- start-up: wait until every agent (and its peers) are matched -------------------------------
+    def unmatched(self) -> dict[str, list[int]]:
+        """Which agents still keep the episode from starting, by what is missing (empty lists: none)."""
+        report = {
+            "observation_reader": [i for i in range(self.n) if self.obs_pubs[i].get_subscription_count() < 1],
+            "action_writer": [i for i in range(self.n) if self.action_subs[i].get_publisher_count() < 1],
+            # Each agent reports ready once its own writers see their readers (peers and monitor).
+            "not_ready": [i for i in range(self.n) if self.wait_for_peers and i not in self.ready],
+        }
+        if self.pose_source == "robots":
+            report["robot_pose"] = [i for i in range(self.n) if i not in self.robot_cells]
+        return report
+
     def peers_matched(self) -> bool:
-        for i in range(self.n):
-            if self.obs_pubs[i].get_subscription_count() < 1 or self.action_subs[i].get_publisher_count() < 1:
-                return False
-        if self.pose_source == "robots" and len(self.robot_cells) < self.n:
-            return False
-        # Each agent reports ready once its own writers see their readers (peers and monitor).
-        return not self.wait_for_peers or len(self.ready) == self.n
+        return not any(self.unmatched().values())
 
     def try_start(self) -> None:
         waited = time.monotonic() - self.created
         if not self.peers_matched():
             if waited > self.start_timeout:
-                self.get_logger().error(f"agents not matched after {self.start_timeout:.0f}s; giving up")
+                # The run never started: say who was missing, in the log and in the results file, and exit 3.
+                report = self.unmatched()
+                agents = sorted(set().union(*report.values()))
+                detail = "; ".join(f"{kind}: {ids}" for kind, ids in report.items() if ids)
+                self.get_logger().error(f"agents {agents} not matched after {self.start_timeout:.0f}s ({detail}); "
+                                        "giving up")
+                if self.result_path is not None:
+                    with self.result_path.open("a") as fh:
+                        fh.write(json.dumps({"start_failure": {"waited_s": round(waited, 1), "agents": agents,
+                                                               **report}}) + "\n")
+                self.exit_code = 3
                 self.finish_all(EpisodeStatus.ABORTED)
             return
         self.start_timer.cancel()

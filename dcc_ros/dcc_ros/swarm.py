@@ -153,7 +153,28 @@ def read_episode_records(out: Path) -> list[dict]:
     results = out / "sim_results.jsonl"
     if not results.exists():
         return []
-    return [json.loads(ln) for ln in results.read_text().splitlines() if ln.strip()]
+    lines = [json.loads(ln) for ln in results.read_text().splitlines() if ln.strip()]
+    return [record for record in lines if "episode_id" in record]
+
+
+def read_start_failure(out: Path) -> dict | None:
+    """The simulator's report of a run that never started (who was not matched), if it wrote one."""
+    results = out / "sim_results.jsonl"
+    if not results.exists():
+        return None
+    for ln in results.read_text().splitlines():
+        if ln.strip() and "start_failure" in (record := json.loads(ln)):
+            return record["start_failure"]
+    return None
+
+
+def start_failure_text(report: dict) -> str:
+    """One line: which agents never matched, and what each of them lacked."""
+    kinds = {"observation_reader": "no observation reader", "action_writer": "no action writer",
+             "not_ready": "own endpoints not matched", "robot_pose": "no robot pose"}
+    detail = "; ".join(f"{text}: {report[kind]}" for kind, text in kinds.items() if report.get(kind))
+    return (f"the episode never started: after {report['waited_s']:.0f} s, agents {report['agents']} "
+            f"never matched ({detail})")
 
 
 def summarize(out: Path, started: float) -> dict:
@@ -269,7 +290,10 @@ class Launcher:
             while not self.interrupted:
                 executor.spin_once(timeout_sec=0.1)
                 if not self.sim.alive():
-                    if self.sim.proc is not None and self.sim.proc.returncode != 0:
+                    report = read_start_failure(self.out)
+                    if report is not None:
+                        self.failure = start_failure_text(report)
+                    elif self.sim.proc is not None and self.sim.proc.returncode != 0:
                         self.failure = (f"child dcc_sim failed (exit {self.sim.proc.returncode}): "
                                         f"{self.sim.last_line()}")
                     break
@@ -358,6 +382,10 @@ def main(argv: list[str] | None = None) -> int:
         launcher.stop_all()
         shutil.rmtree(out / "weights", ignore_errors=True)  # the shared weights file (a copy of the policy's)
     summary = summarize(out, launcher.started)
+    if not launcher.failure and not launcher.interrupted and not summary["episodes"]:
+        launcher.failure = "the simulator ended without running an episode (see " + str(out / "logs" / "sim.log") + ")"
+    if (report := read_start_failure(out)) is not None:
+        summary["start_failure"] = report
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if launcher.failure:
         print(f"dcc-swarm: {launcher.failure}", file=sys.stderr)
