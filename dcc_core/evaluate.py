@@ -3,6 +3,7 @@
     dcc-eval --policy PATH|expert|follow --test-set FILE [FILE ...] [--cases N]
              [--comm-mode dcc|rr-n2|none] [--form batched|per-agent] [--json OUT] [--trace OUT.jsonl]
              [--workers K] [--max-steps T] [--expert-time-limit S] [--no-progress]
+             [--shield none|cs-pibt] [--shield-stall-steps K] [--shield-top-priority]
 
 Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
 maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
@@ -38,6 +39,7 @@ import numpy as np
 
 from dcc_core import expert, testsets
 from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
+from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, default_max_steps
 
@@ -125,6 +127,7 @@ class LearnedPolicy:
         self._torch = torch
         self._per_agent_step = per_agent_step if self.form == "per-agent" else None
         self._hidden = None
+        self.last_q: np.ndarray | None = None  # (n, 5) Q values of the last step: a shield's preferences
 
     def reset(self, world: MAPFWorld) -> None:
         self._hidden = self._torch.zeros(world.num_agents, int(self.policy.hidden_size))
@@ -136,9 +139,10 @@ class LearnedPolicy:
                   torch.from_numpy(world.positions), self._hidden, self.comm_mode)
         with torch.inference_mode():
             if self._per_agent_step is None:
-                actions, _q, requests, self._hidden = self.policy.step_batched(*inputs)
+                actions, q, requests, self._hidden = self.policy.step_batched(*inputs)
             else:
-                actions, _q, requests, self._hidden = self._per_agent_step(self.policy, *inputs)
+                actions, q, requests, self._hidden = self._per_agent_step(self.policy, *inputs)
+        self.last_q = q.numpy()
         return actions.numpy().astype(np.int64), requests.numpy().astype(np.int64).reshape(-1, 2)
 
 
@@ -150,6 +154,7 @@ class PolicySpec:
     comm_mode: str | None = None
     form: str | None = None
     expert_time_limit_s: float = 10.0
+    shield: ShieldConfig = ShieldConfig()  # learned policies only: their Q values are the preferences
 
     @property
     def builtin(self) -> bool:
@@ -168,8 +173,9 @@ def make_policy(spec: PolicySpec) -> EpisodePolicy:
     return LearnedPolicy(spec.name, spec.comm_mode, spec.form)
 
 
-# One trace step: (step, positions before it, actions, rewards, request pairs); see dcc_core.trace.
-TraceStep = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+# One trace step: (step, positions before it, actions applied, rewards, request pairs, the policy's own
+# actions under a shield or None); see dcc_core.trace.
+TraceStep = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
 
 
 @dataclass(frozen=True)
@@ -180,14 +186,20 @@ class CaseResult:
     requests: int
     compute_s: float  # wall time of the case in its process
     trace: list[TraceStep] | None = None
+    shield_changes: int = 0  # actions the shield changed (applied != proposed)
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
-             record_trace: bool = False, max_steps: int | None = None) -> CaseResult:
-    """Play one case until every agent is on its goal or the step limit (default: the paper's)."""
+             record_trace: bool = False, max_steps: int | None = None,
+             shield: ShieldConfig | None = None) -> CaseResult:
+    """Play one case until every agent is on its goal or the step limit (default: the paper's).
+
+    With a shield, the policy's actions are its proposals: the shield turns them (through the policy's Q
+    values, ``last_q``) into the applied ones, which the world's rules then never need to undo."""
     started = time.perf_counter()
     world = MAPFWorld(grid, starts, goals, max_steps)
     trace: list[TraceStep] | None = [] if record_trace else None
+    guard = shield.make(world.grid, world.goals, world.goal_distances) if shield is not None else None
     try:
         policy.reset(world)
     except NoPlanError:
@@ -196,27 +208,38 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
     while not world.done and world.t < world.max_steps:
         positions = world.positions  # step() replaces the array, so this stays the "before" positions
         actions, requests = policy.act(world)
+        proposed = None
+        if guard is not None:
+            q = getattr(policy, "last_q", None)
+            if q is None:
+                raise ValueError("a shield needs a policy with Q values (a learned policy)")
+            proposed, actions = actions, guard(positions, q, actions)
         result = world.step(actions)
+        if guard is not None and result.collided.any():  # the shield promises conflict-free moves
+            raise RuntimeError(f"shielded step {world.t - 1} of case {case} collided")
         total_requests += len(requests)
         if trace is not None:
-            trace.append((world.t - 1, positions, actions, result.rewards, requests))
+            trace.append((world.t - 1, positions, actions, result.rewards, requests, proposed))
     steps = world.t if world.done else world.max_steps
-    return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace)
+    return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace,
+                      guard.changed if guard is not None else 0)
 
 
 # Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
 _worker_policy: EpisodePolicy | None = None
+_worker_shield: ShieldConfig | None = None
 
 
 def _init_worker(spec: PolicySpec) -> None:
-    global _worker_policy
+    global _worker_policy, _worker_shield
     _worker_policy = make_policy(spec)
+    _worker_shield = spec.shield
 
 
 def _run_task(task: tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool, int | None]) -> tuple[int, CaseResult]:
     set_index, *case_args = task
     assert _worker_policy is not None
-    return set_index, run_case(_worker_policy, *case_args)
+    return set_index, run_case(_worker_policy, *case_args, shield=_worker_shield)
 
 
 @dataclass(frozen=True)
@@ -257,6 +280,10 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
         "max_steps": max_steps or default_max_steps(test_set.map_size),
         "successes": int(sum(r.success for r in results)),
         "avg_case_s": float(np.mean([r.compute_s for r in results])),
+        "shield": spec.shield.name,
+        "shield_stall_steps": spec.shield.stall_steps,
+        "shield_top_priority": spec.shield.top_priority,
+        "avg_shield_changes": float(np.mean([r.shield_changes for r in results])),
         "per_case": [{"case": r.case, "success": r.success, "steps": r.steps, "requests": r.requests}
                      for r in results],
     }
@@ -330,7 +357,7 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
     pool = None
     try:
         if workers == 1:  # in this process, with the policy already built
-            outcomes = ((task[0], run_case(probe, *task[1:])) for task in tasks)
+            outcomes = ((task[0], run_case(probe, *task[1:], shield=spec.shield)) for task in tasks)
         else:
             # spawn: workers start clean (no forked torch threads or locks from this process).
             pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (spec,))
@@ -338,8 +365,9 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
         for set_index, result in outcomes:
             results[set_index].append(result)
             if writers is not None:
-                for step, positions, actions, rewards, requests in result.trace:
-                    writers[set_index].write(result.case, step, positions, actions, rewards, requests.tolist())
+                for step, positions, actions, rewards, requests, proposed in result.trace:
+                    writers[set_index].write(result.case, step, positions, actions, rewards, requests.tolist(),
+                                             proposed)
             bar.update()
     finally:
         bar.close()
@@ -362,6 +390,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
     return value
 
 
@@ -390,6 +428,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-steps", type=_positive_int,
                         help="step limit per case (default the paper's: 256 up to 40x40 maps, 386 beyond)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--shield", choices=SHIELDS, default="none",
+                        help="learned policies: cs-pibt makes every step collision-free over the policy's Q "
+                             "values (default none: the world's own rule, the paper's setting)")
+    parser.add_argument("--shield-stall-steps", type=_non_negative_int, default=DEFAULT_STALL_STEPS,
+                        help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's "
+                             f"distance order (0: never; default {DEFAULT_STALL_STEPS})")
+    parser.add_argument("--shield-top-priority", action="store_true",
+                        help="cs-pibt: the top-priority agent always takes PIBT's distance order")
     return parser
 
 
@@ -408,9 +454,10 @@ def load_sets(paths: Sequence[Path], cases: int | None) -> list[TestSet]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit)
-    if spec.builtin and (args.comm_mode or args.form):
-        parser.error(f"--comm-mode and --form apply to learned policies, not to the built-in {spec.name!r}")
+    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit,
+                      ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority))
+    if spec.builtin and (args.comm_mode or args.form or args.shield != "none"):
+        parser.error(f"--comm-mode, --form and --shield apply to learned policies, not to the built-in {spec.name!r}")
     try:
         sets = load_sets(args.test_set, args.cases)
         records = evaluate(spec, sets, args.workers, args.trace, not args.no_progress, args.max_steps)

@@ -1,7 +1,7 @@
 """Centralized expert planner: LaCAM search over PIBT steps, and a one-step PIBT labeler.
 
 Both follow Okumura's algorithms (PIBT, AIJ 2022; LaCAM, AAAI 2023) under this project's world rules
-(shared/notes/dcc-reference-facts.md): all agents move at once by one cell in the 4 directions or stay,
+(docs/reference.md, "Grid world"): all agents move at once by one cell in the 4 directions or stay,
 never onto an obstacle, never two agents in one cell, never two agents swapping cells; following an
 agent into the cell it vacates and rotations of three or more agents are legal.
 
@@ -178,8 +178,13 @@ class _PIBT:
         config: list[int],
         order: Sequence[int],
         constraints: Sequence[tuple[int, int]] = (),
+        prefs: Sequence[Sequence[int] | None] | None = None,
     ) -> list[int] | None:
-        """Next configuration, or None when the constraints or a top-priority agent cannot be satisfied."""
+        """Next configuration, or None when the constraints or a top-priority agent cannot be satisfied.
+
+        ``prefs[i]``, when given and not None, is agent i's own candidate order (its next cells, best first,
+        each a cell of ``inst.neighbors``); such an agent tries exactly those and gets no swap technique.
+        Agents without one use PIBT's distance order."""
         neighbors, dists = self.inst.neighbors, self.inst.dist
         occ_now, occ_next = self.occupied_now, self.occupied_next
         tie = self.rng.random if self.rng is not None else None
@@ -189,12 +194,17 @@ class _PIBT:
         def push(i: int) -> bool:
             v = config[i]
             d = dists[i]
-            # Closest to goal first; among equals prefer a vacant cell (no one to push), then chance.
-            if tie is None:
-                cands = sorted(neighbors[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0))
+            given = prefs[i] if prefs is not None else None
+            if given is not None:
+                cands = list(given)
+                partner = -1
             else:
-                cands = sorted(neighbors[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0) + 0.4 * tie())
-            partner = self._swap_partner(i, cands[0], config, nxt) if self.swap else -1
+                # Closest to goal first; among equals prefer a vacant cell (no one to push), then chance.
+                if tie is None:
+                    cands = sorted(neighbors[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0))
+                else:
+                    cands = sorted(neighbors[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0) + 0.4 * tie())
+                partner = self._swap_partner(i, cands[0], config, nxt) if self.swap else -1
             if partner >= 0:
                 cands.reverse()  # step away from the goal so the partner can follow
             for rank, u in enumerate(cands):

@@ -1,7 +1,8 @@
 """The per-step trace format shared by `dcc-eval --trace` and the ROS swarm's `trace.jsonl`.
 
 One JSON line per step and case: positions before the step, the actions applied, the rewards, and the
-sorted (requester, receiver) pairs of the step. The two producers are compared line by line.
+sorted (requester, receiver) pairs of the step; under a shield (``dcc_core.shield``) also ``proposed``, the
+agents' own actions, which the shield turned into the applied ones. The two producers are compared line by line.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import numpy as np
 
 
 def trace_record(case: int, step: int, positions: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-                 requests: Iterable[tuple[int, int]]) -> dict:
-    return {
+                 requests: Iterable[tuple[int, int]], proposed: np.ndarray | None = None) -> dict:
+    record = {
         "case": int(case),
         "step": int(step),
         "positions": np.asarray(positions, dtype=np.int64).tolist(),
@@ -24,6 +25,9 @@ def trace_record(case: int, step: int, positions: np.ndarray, actions: np.ndarra
         "rewards": [round(float(r), 6) for r in np.asarray(rewards, dtype=np.float32)],
         "requests": sorted([int(i), int(j)] for i, j in requests),
     }
+    if proposed is not None:
+        record["proposed"] = np.asarray(proposed, dtype=np.int64).tolist()
+    return record
 
 
 class TraceWriter:
@@ -33,9 +37,10 @@ class TraceWriter:
         self._fh: IO[str] | None = open(path, "a", buffering=1) if path else None  # noqa: SIM115
 
     def write(self, case: int, step: int, positions: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-              requests: Iterable[tuple[int, int]]) -> None:
+              requests: Iterable[tuple[int, int]], proposed: np.ndarray | None = None) -> None:
         if self._fh is not None:
-            self._fh.write(json.dumps(trace_record(case, step, positions, actions, rewards, requests)) + "\n")
+            record = trace_record(case, step, positions, actions, rewards, requests, proposed)
+            self._fh.write(json.dumps(record) + "\n")
             self._fh.flush()
 
     def close(self) -> None:

@@ -90,10 +90,10 @@ def run_swarm(policy: Path, test_set: Path, out: Path, env: dict[str, str], *ext
 
 
 def run_eval_trace(policy: Path, test_set: Path, trace: Path, comm_mode: str | None = None,
-                   max_steps: int = MAX_STEPS) -> None:
+                   max_steps: int = MAX_STEPS, *extra: str) -> None:
     """The in-process per-agent rollout of the same policy and instance: the swarm's exact baseline."""
     cmd = [str(BIN / "dcc-eval"), "--policy", str(policy), "--test-set", str(test_set), "--form", "per-agent",
-           "--max-steps", str(max_steps), "--workers", "1", "--no-progress", "--trace", str(trace)]
+           "--max-steps", str(max_steps), "--workers", "1", "--no-progress", "--trace", str(trace), *extra]
     if comm_mode:
         cmd += ["--comm-mode", comm_mode]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -17,7 +17,7 @@ import pytest
 
 from dcc_core.trace import read_trace
 
-from .conftest import BIN, make_test_set, run_eval_trace, run_swarm
+from .conftest import BIN, MAX_STEPS, make_test_set, run_eval_trace, run_swarm
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.ros
@@ -157,3 +157,21 @@ def test_monitor_records_a_rosbag_with_every_request(lively_policy: Path, instan
                 replies += 1
     assert requested == summary["requests"] > 0
     assert replies == summary["replies"]
+
+
+def test_shielded_swarm_trace_equals_shielded_in_process_rollout(lively_policy: Path, instance_files: list[Path],
+                                                                   ros_env: dict[str, str], tmp_path: Path) -> None:
+    """`--shield cs-pibt`: the agents' Q values travel in dcc_msgs/Action and the simulator applies CS-PIBT;
+    the trace (proposed and applied actions) equals `dcc-eval --form per-agent --shield cs-pibt` line for line."""
+    test_set = instance_files[8]  # 12 agents on 16x16: the lively policy's moves collide here
+    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4",
+                     "--shield", "cs-pibt")
+    assert done.returncode == 0, done.stdout + done.stderr
+    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, "--shield", "cs-pibt")
+    swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
+    expected = read_trace(tmp_path / "eval.jsonl")
+    assert len(swarm) == len(expected) > 0
+    for got, want in zip(swarm, expected, strict=True):
+        assert got == want, f"step {want['step']} differs"
+    assert any(line["proposed"] != line["actions"] for line in swarm), "the shield should have changed a move"
+    assert all(r != -0.5 for line in swarm for r in line["rewards"]), "a shielded step never collides"

@@ -25,6 +25,7 @@ from rclpy.node import Node
 from std_msgs.msg import Bool
 
 from dcc_core.grid import NUM_ACTIONS, STAY
+from dcc_core.shield import DEFAULT_STALL_STEPS, ShieldConfig
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, fov_neighbors
 
@@ -97,6 +98,10 @@ class SimNode(Node):
         # geometry_msgs/PoseStamped on /agent_<i>/pose, mapped through the map's origin and resolution.
         self.declare_parameter("pose_source", "grid")
         self.declare_parameter("robot_deadline_s", 30.0)
+        # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.shield).
+        self.declare_parameter("shield", "none")
+        self.declare_parameter("shield_stall_steps", DEFAULT_STALL_STEPS)
+        self.declare_parameter("shield_top_priority", False)
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.case = int(p("case"))
@@ -122,6 +127,9 @@ class SimNode(Node):
         if self.pose_source not in ("grid", "robots"):
             raise ValueError(f"pose_source must be 'grid' or 'robots', got {self.pose_source!r}")
         self.robot_deadline = float(p("robot_deadline_s"))
+        self.shield_config = ShieldConfig(str(p("shield")), int(p("shield_stall_steps")),
+                                          bool(p("shield_top_priority")))
+        self.shield = self.shield_config.make(grid, goals, self.world.goal_distances)
         self.robot_cells: dict[int, tuple[int, int]] = {}
         self.driving_since: float | None = None
 
@@ -201,6 +209,7 @@ class SimNode(Node):
     def start_episode(self, start_wait_s: float = 0.0) -> None:
         grid, starts, goals = self.instance
         self.world = MAPFWorld(grid, starts, goals, max_steps=self.world.max_steps)
+        self.shield = self.shield_config.make(grid, goals, self.world.goal_distances)  # fresh priorities
         if self.pose_source == "robots":
             measured = np.array([self.robot_cells[i] for i in range(self.n)], dtype=np.int64)
             if not np.array_equal(measured, starts):
@@ -249,6 +258,10 @@ class SimNode(Node):
         if not 0 <= msg.action < NUM_ACTIONS:
             self.drops.drop("action-out-of-range", f"agent {agent} action {msg.action}")
             return
+        if self.shield is not None and (len(msg.q_values) != NUM_ACTIONS
+                                        or not np.isfinite(np.asarray(msg.q_values, dtype=np.float32)).all()):
+            self.drops.drop("action-bad-q", f"agent {agent}: {len(msg.q_values)} Q values or non-finite ones")
+            return
         if agent in self.actions:
             self.drops.drop("action-duplicate", f"agent {agent}")
             return
@@ -273,6 +286,7 @@ class SimNode(Node):
         assert rec is not None
         elapsed_ms = (time.monotonic() - self.step_started) * 1e3
         actions = np.full(self.n, STAY, dtype=np.int64)
+        q = np.zeros((self.n, NUM_ACTIONS), dtype=np.float32)  # the shield's preferences (the agents' Q values)
         requests: list[tuple[int, int]] = []
         missing: list[int] = []
         for i in range(self.n):
@@ -287,12 +301,18 @@ class SimNode(Node):
                 continue
             self.missed_in_a_row[i] = 0
             actions[i] = msg.action
+            if self.shield is not None:
+                q[i] = msg.q_values  # checked on arrival: 5 finite values
             requests += [(i, int(j)) for j in msg.requested_ids]
             rec.agent_timeouts += len(msg.timed_out_ids)
         requests.sort()
         positions_before = w.positions.copy()
+        proposed = None
+        if self.shield is not None:  # agents without an action stay and cannot be pushed: obstacles to others
+            pinned = np.isin(np.arange(self.n), missing)
+            proposed, actions = actions, self.shield(positions_before, q, actions, pinned=pinned)
         result = w.step(actions)
-        self.trace.write(self.case, w.t - 1, positions_before, actions, result.rewards, requests)
+        self.trace.write(self.case, w.t - 1, positions_before, actions, result.rewards, requests, proposed)
         rec.steps = w.t
         rec.requests += len(requests)
         rec.missing_actions += len(missing)

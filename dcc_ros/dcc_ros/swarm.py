@@ -29,6 +29,7 @@ from pathlib import Path
 
 import yaml
 
+from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS
 from dcc_ros.common import EXECUTORS, SWARM_KEY_ENV
 
 PR_SET_PDEATHSIG = 1
@@ -99,6 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robots: cells come from /agent_i/pose (geometry_msgs/PoseStamped) of real robots")
     ap.add_argument("--fake-robots", action="store_true",
                     help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
+    ap.add_argument("--shield", choices=list(SHIELDS), default="none",
+                    help="the simulator's conflict rule: cs-pibt over the agents' Q values (default none)")
+    ap.add_argument("--shield-stall-steps", type=int, default=DEFAULT_STALL_STEPS,
+                    help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's order")
+    ap.add_argument("--shield-top-priority", action="store_true",
+                    help="cs-pibt: the top-priority agent always takes PIBT's distance order")
     ap.add_argument("--no-auth", action="store_true",
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
     ap.add_argument("--executor", choices=list(EXECUTORS), default="events",
@@ -128,6 +135,9 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
            "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
            "wait_for_peers": True, "pose_source": args.pose_source}
+    sim.update(shield=getattr(args, "shield", "none"),
+               shield_stall_steps=getattr(args, "shield_stall_steps", DEFAULT_STALL_STEPS),
+               shield_top_priority=getattr(args, "shield_top_priority", False))
     monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
                "best_effort": args.best_effort}
     agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
@@ -342,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.agents_per_process < 1 or args.agents < 1 or args.episodes < 1:
         print("dcc-swarm: --agents, --agents-per-process and --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if args.shield_stall_steps < 0:
+        print(f"dcc-swarm: --shield-stall-steps must be >= 0, got {args.shield_stall_steps}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

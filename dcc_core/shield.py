@@ -1,0 +1,213 @@
+"""Shielded execution: CS-PIBT over the policy's own preferences (Veerapaneni et al., ICAPS 2024).
+
+Without a shield the world resolves a conflict the naive way: colliding movers stay where they are, so a
+policy that keeps proposing the same blocked move freezes. CS-PIBT replaces that rule: each step, PIBT
+(``dcc_core.expert._PIBT``, the expert's own) runs with every agent's candidate cells ordered by its Q
+values, best first, and PIBT's priorities (+1 per step off the goal, back to a fraction on it). The joint
+move it returns has no vertex and no swap conflict, agents in the way are pushed aside, and an agent keeps
+its top choice wherever that does not conflict with the others' moves.
+
+Reachability. PIBT brings every agent to its goal on a biconnected map because the agent with the highest
+priority walks a shortest path; learned preferences lose that. So an agent that has not got closer to its
+goal in the last ``stall_steps`` steps, and with ``top_priority`` the agent of the highest priority, takes
+PIBT's own distance order (with its swap technique) instead of its Q order.
+
+``cs_pibt`` is a pure function of (grid, positions, goals, Q values, priorities, which agents take the
+distance order); ``CSPIBTShield`` carries the history along one episode (priorities and distances) and is
+what ``dcc-eval --shield cs-pibt`` and the ROS simulator (``dcc-swarm --shield cs-pibt``) run.
+Ties are broken without chance: equal Q values by action order, PIBT's distance order as the expert's
+``seed=None`` labeler breaks them.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dcc_core.expert import _PIBT, _checked, _initial_priorities, _Instance, _next_priorities, _order
+from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
+
+__all__ = ["DEFAULT_STALL_STEPS", "SHIELDS", "CSPIBTShield", "ShieldConfig", "cs_pibt"]
+
+SHIELDS = ("none", "cs-pibt")
+# Chosen on the validation sets (data/validation), see the README's "Shielded execution".
+DEFAULT_STALL_STEPS = 8
+
+
+def _preferences(inst: _Instance, config: list[int], q: np.ndarray, pinned: np.ndarray) -> list[list[int]]:
+    """Each agent's candidate cells in its Q order (stable: ties by action order), moves into obstacles or
+    off the map left out; a pinned agent's only candidate is its own cell."""
+    width = inst.width
+    step = [int(dx * width + dy) for dx, dy in ACTIONS]
+    ranked = np.argsort(-q, axis=1, kind="stable").tolist()
+    prefs = []
+    for i, v in enumerate(config):
+        if pinned[i]:
+            prefs.append([v])
+            continue
+        free = inst.neighbors[v]
+        cells = []
+        for a in ranked[i]:
+            u = v + step[a]
+            # A move off the map can wrap to a free cell of the next row: only neighbours of v count.
+            if a == STAY or u in free:
+                cells.append(u)
+        prefs.append(cells)
+    return prefs
+
+
+def _keep_top_choices(inst: _Instance, config: list[int], nxt: list[int], prefs: list[list[int] | None],
+                      order: Sequence[int]) -> None:
+    """Give every agent with its own preferences its top choice wherever the others' moves leave it free.
+
+    PIBT can deny a top choice that ends up free: a pusher first reserves our cell (so its own cell is
+    barred to us, a swap), then takes another way. In priority order, repeated until nothing changes (a move
+    frees a cell another agent may want); each change keeps the configuration conflict-free."""
+    owner = {u: i for i, u in enumerate(nxt)}
+    now = {v: i for i, v in enumerate(config)}
+    changed = True
+    while changed:
+        changed = False
+        for i in order:
+            want = prefs[i]
+            if want is None or nxt[i] == want[0]:
+                continue
+            u, v = want[0], config[i]
+            k = now.get(u, -1)
+            if u in owner or (k >= 0 and nxt[k] == v):
+                continue  # taken, or a swap with the agent standing there
+            del owner[nxt[i]]
+            owner[u] = i
+            nxt[i] = u
+            changed = True
+
+
+def _actions(inst: _Instance, config: list[int], nxt: list[int]) -> np.ndarray:
+    delta = {int(dx * inst.width + dy): a for a, (dx, dy) in enumerate(ACTIONS)}
+    return np.array([delta[u - v] for v, u in zip(config, nxt, strict=True)], dtype=np.int64)
+
+
+def _shield_step(inst: _Instance, pibt: _PIBT, config: list[int], q: np.ndarray, priorities: list[float],
+                 distance_order: np.ndarray, pinned: np.ndarray) -> np.ndarray:
+    order = _order(priorities)
+    q_prefs = _preferences(inst, config, q, pinned)
+    prefs: list[list[int] | None] = [None if distance_order[i] and not pinned[i] else p
+                                     for i, p in enumerate(q_prefs)]
+    # Pinned agents are fixed in advance (LaCAM's constraints), so no push and no swap-technique pull moves them.
+    fixed = [(i, config[i]) for i in np.flatnonzero(pinned).tolist()]
+    nxt = pibt.step(config, order, fixed, prefs)
+    assert nxt is not None  # every agent may stay, and the pinned cells are distinct: PIBT always succeeds
+    _keep_top_choices(inst, config, nxt, prefs, order)
+    return _actions(inst, config, nxt)
+
+
+def _checked_q(q_values: np.ndarray, n: int) -> np.ndarray:
+    q = np.asarray(q_values, dtype=np.float64)
+    if q.shape != (n, NUM_ACTIONS):
+        raise ValueError(f"q_values must have shape ({n}, {NUM_ACTIONS}), got {q.shape}")
+    if not np.isfinite(q).all():
+        agent = int(np.argwhere(~np.isfinite(q))[0, 0])
+        raise ValueError(f"q_values must be finite, got a non-finite value for agent {agent}")
+    return q
+
+
+def _mask(mask: np.ndarray | None, n: int, name: str) -> np.ndarray:
+    if mask is None:
+        return np.zeros(n, dtype=bool)
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {mask.shape}")
+    return mask
+
+
+def cs_pibt(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray, q_values: np.ndarray,
+            priorities: np.ndarray, distance_order: np.ndarray | None = None,
+            pinned: np.ndarray | None = None) -> np.ndarray:
+    """One CS-PIBT step: int64 actions (n,) that the world applies without any collision.
+
+    ``q_values`` (n, 5): each agent's preference over the actions (higher first; ties by action order).
+    ``priorities`` (n,): higher decides first (ties to the lower index), as PIBT's. ``distance_order`` (n,)
+    bool: these agents take PIBT's distance order (with the swap technique) instead of their Q order.
+    ``pinned`` (n,) bool: these agents stay and cannot be pushed (an agent that sent no action).
+    """
+    grid, positions, goals = _checked(grid, positions, goals, "position")
+    n = len(positions)
+    q = _checked_q(q_values, n)
+    prio = np.asarray(priorities, dtype=np.float64)
+    if prio.shape != (n,) or not np.isfinite(prio).all():
+        raise ValueError(f"priorities must be {n} finite numbers, got shape {prio.shape}")
+    inst = _Instance(grid, goals, distance_maps(grid, goals))
+    return _shield_step(inst, _PIBT(inst, None), inst.flat(positions), q, prio.tolist(),
+                        _mask(distance_order, n, "distance_order"), _mask(pinned, n, "pinned"))
+
+
+class CSPIBTShield:
+    """CS-PIBT along one episode: call it at every step with the positions and the agents' Q values.
+
+    It keeps PIBT's running priorities (start: distance / free cells; then +1 per step off the goal, back to
+    the fraction on it) and each agent's distance to its goal over the last ``stall_steps`` steps: an agent
+    whose distance now is no smaller than ``stall_steps`` steps ago (and that is off its goal) takes PIBT's
+    distance order; so does the top-priority agent when ``top_priority``. ``stall_steps=0``: never.
+    """
+
+    def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None,
+                 stall_steps: int = DEFAULT_STALL_STEPS, top_priority: bool = False) -> None:
+        if stall_steps < 0:
+            raise ValueError(f"stall_steps must be >= 0, got {stall_steps}")
+        self.grid, _, self.goals = _checked(grid, goals, goals, "goal")
+        dist = distance_maps(self.grid, self.goals) if dist is None else np.asarray(dist)
+        self.inst = _Instance(self.grid, self.goals, dist)
+        self.pibt = _PIBT(self.inst, None)
+        self.stall_steps = stall_steps
+        self.top_priority = top_priority
+        self.priorities: list[float] | None = None
+        self.history: deque[np.ndarray] = deque(maxlen=stall_steps + 1)
+        self.changed = 0  # actions the shield changed so far (executed != proposed)
+
+    def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
+                 pinned: np.ndarray | None = None) -> np.ndarray:
+        """Actions for this step. ``proposed`` (the agents' own actions) only feeds the ``changed`` count."""
+        _, positions, _ = _checked(self.grid, positions, self.goals, "position")
+        n = len(positions)
+        q = _checked_q(q_values, n)
+        config = self.inst.flat(positions)
+        if self.priorities is None:
+            self.priorities = _initial_priorities(self.inst, config)
+        else:
+            self.priorities = _next_priorities(self.priorities, config, self.inst.goals)
+        dist = np.array([self.inst.dist[i][v] for i, v in enumerate(config)])
+        self.history.append(dist)
+        distance_order = np.zeros(n, dtype=bool)
+        if self.stall_steps > 0 and len(self.history) > self.stall_steps:
+            distance_order = (dist >= self.history[0]) & (dist > 0)
+        if self.top_priority:
+            distance_order[_order(self.priorities)[0]] = True
+        actions = _shield_step(self.inst, self.pibt, config, q, self.priorities, distance_order,
+                               _mask(pinned, n, "pinned"))
+        if proposed is not None:
+            self.changed += int((actions != np.asarray(proposed)).sum())
+        return actions
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Which shield an evaluation or a simulator runs, and its settings (picklable, for worker processes)."""
+
+    name: str = "none"
+    stall_steps: int = DEFAULT_STALL_STEPS
+    top_priority: bool = False
+
+    def __post_init__(self) -> None:
+        if self.name not in SHIELDS:
+            raise ValueError(f"unknown shield {self.name!r}: expected one of {', '.join(SHIELDS)}")
+        if self.stall_steps < 0:
+            raise ValueError(f"shield stall steps must be >= 0, got {self.stall_steps}")
+
+    def make(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None) -> CSPIBTShield | None:
+        """The shield for one episode; None for "none"."""
+        if self.name == "none":
+            return None
+        return CSPIBTShield(grid, goals, dist, self.stall_steps, self.top_priority)
