@@ -49,7 +49,8 @@ def wait_for_steps(trace: Path, steps: int, timeout: float = 180) -> None:
 
 def agent_process(launcher: subprocess.Popen, agent: int) -> psutil.Process:
     for child in psutil.Process(launcher.pid).children(recursive=True):
-        if f"agent_ids:={agent}" in child.cmdline():
+        # exec'd agent processes carry their ids in the command line, forked ones in their name
+        if f"agent_ids:={agent}" in child.cmdline() or child.name() == f"dcc_agent_{agent}":
             return child
     raise AssertionError(f"no process hosts agent {agent}")
 

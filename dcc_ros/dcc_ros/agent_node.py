@@ -209,6 +209,7 @@ class AgentNode(Node):
                 return
         self.ready_timer.cancel()
         self.ready_pub.publish(Bool(data=True))
+        self.get_logger().info("endpoints matched")  # its time stamp: one phase of the swarm's start
 
     # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
     def on_observation(self, msg: Observation) -> None:
@@ -505,10 +506,14 @@ def main(argv: list[str] | None = None) -> int:
         policy_path = str(g("policy").value)
         if not policy_path:
             raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")
-        policy = load_any_policy(policy_path)
-        if str(g("shared_weights_dir").value):
-            policy.share_weights(str(g("shared_weights_dir").value))
-        warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
+        # Forked from a warm parent (dcc-swarm --spawn fork): the policy is loaded and warmed up already.
+        zygote = sys.modules.get("dcc_ros.zygote")
+        policy = zygote.preloaded_policy(policy_path, str(g("shared_weights_dir").value)) if zygote else None
+        if policy is None:
+            policy = load_any_policy(policy_path)
+            if str(g("shared_weights_dir").value):
+                policy.share_weights(str(g("shared_weights_dir").value))
+            warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
         config = AgentConfig(**{name: g(name).value for name in vars(defaults)})
         for i in ids:
             node = AgentNode(i, policy, config)

@@ -71,6 +71,7 @@ class EpisodeRecord:
     rejoined_agents: list[dict] = field(default_factory=list)
     step_time_ms: list[float] = field(default_factory=list)
     start_wait_s: float = 0.0
+    start_phases: dict[str, float] = field(default_factory=dict)  # seconds until each start condition held
     dropped: dict[str, int] = field(default_factory=dict)
     finished: bool = False  # false: the simulator was stopped mid-episode (the record ends at `steps`)
 
@@ -79,6 +80,7 @@ class SimNode(Node):
     def __init__(self) -> None:
         super().__init__("dcc_sim")
         self.declare_parameter("test_set", "")
+        self.declare_parameter("instance_file", "")  # .npz of (grid, starts, goals), e.g. dcc-swarm --map's
         self.declare_parameter("case", 0)
         self.declare_parameter("map_size", 20)
         self.declare_parameter("num_agents", 8)
@@ -91,6 +93,8 @@ class SimNode(Node):
         self.declare_parameter("start_timeout_s", 120.0)
         self.declare_parameter("wait_for_peers", True)
         self.declare_parameter("resolution", 1.0)
+        self.declare_parameter("origin_x", 0.0)  # metres: the map frame's point at cell (0, 0)'s corner
+        self.declare_parameter("origin_y", 0.0)
         self.declare_parameter("trace_path", "")
         self.declare_parameter("result_path", "")
         self.declare_parameter("instance_path", "")  # .npz of (grid, starts, goals), for renderers
@@ -106,7 +110,7 @@ class SimNode(Node):
 
         self.case = int(p("case"))
         grid, starts, goals = load_instance(str(p("test_set")), self.case, int(p("map_size")), int(p("num_agents")),
-                                            int(p("seed")), float(p("density")))
+                                            int(p("seed")), float(p("density")), str(p("instance_file")))
         max_steps = int(p("max_steps")) or None
         self.instance = (grid, starts, goals)
         if p("instance_path"):
@@ -119,6 +123,7 @@ class SimNode(Node):
         self.start_timeout = float(p("start_timeout_s"))
         self.wait_for_peers = bool(p("wait_for_peers"))
         self.resolution = float(p("resolution"))
+        self.origin = (float(p("origin_x")), float(p("origin_y")))
         self.trace = TraceWriter(str(p("trace_path")) or None)
         self.result_path = Path(str(p("result_path"))) if p("result_path") else None
         self.drops = DropCounter(self.get_logger())
@@ -157,6 +162,7 @@ class SimNode(Node):
         self.step_started = 0.0
         self.finished = False
         self.exit_code = 0  # run_node's exit status: 3 when the episode never started
+        self.start_phases: dict[str, float] = {}  # what the start waited for -> seconds until it was complete
         self.created = time.monotonic()
         self.map_pub.publish(self._occupancy_grid())
         self.goals_pub.publish(self._pose_array(self.world.goals))
@@ -188,6 +194,10 @@ class SimNode(Node):
 
     def try_start(self) -> None:
         waited = time.monotonic() - self.created
+        for kind, ids in self.unmatched().items():  # the phases of the start, logged as each completes
+            if not ids and kind not in self.start_phases:
+                self.start_phases[kind] = round(waited, 2)
+                self.get_logger().info(f"start: {kind} complete after {waited:.1f}s")
         if not self.peers_matched():
             if waited > self.start_timeout:
                 # The run never started: say who was missing, in the log and in the results file, and exit 3.
@@ -218,7 +228,7 @@ class SimNode(Node):
         # A fresh random id: a restarted simulator never reuses the id of an episode agents remember.
         self.episode_id = secrets.randbelow(2**31 - 1) + 1
         self.record = EpisodeRecord(episode_id=self.episode_id, case=self.case, num_agents=self.n,
-                                    start_wait_s=round(start_wait_s, 3))
+                                    start_wait_s=round(start_wait_s, 3), start_phases=dict(self.start_phases))
         self.get_logger().info(f"episode {self.episode_id} starts (peers matched after {start_wait_s:.1f}s)")
         self.publish_step()
 
@@ -333,7 +343,7 @@ class SimNode(Node):
 
     # --- real-robot pose source ------------------------------------------------------------------------
     def on_robot_pose(self, agent: int, msg: PoseStamped) -> None:
-        cell = point_to_cell(msg.pose.position.x, msg.pose.position.y, self.resolution)
+        cell = point_to_cell(msg.pose.position.x, msg.pose.position.y, self.resolution, self.origin)
         rows, cols = self.world.grid.shape
         if not (0 <= cell[0] < rows and 0 <= cell[1] < cols):
             self.drops.drop("pose-off-map", f"agent {agent} at ({msg.pose.position.x:.2f}, {msg.pose.position.y:.2f})")
@@ -417,6 +427,7 @@ class SimNode(Node):
         msg.info.resolution = self.resolution
         # Cell (x, y) = (row, column) is data[x * width + y]: rows along the map's y axis.
         msg.info.height, msg.info.width = int(grid.shape[0]), int(grid.shape[1])
+        msg.info.origin.position.x, msg.info.origin.position.y = self.origin
         msg.info.origin.orientation.w = 1.0
         msg.data = (grid.astype(np.int8) * 100).ravel().tolist()
         return msg
@@ -427,7 +438,7 @@ class SimNode(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         for cell in cells:
             pose = Pose()
-            pose.position.x, pose.position.y = cell_center(cell, self.resolution)
+            pose.position.x, pose.position.y = cell_center(cell, self.resolution, self.origin)
             pose.orientation.w = 1.0
             msg.poses.append(pose)
         return msg

@@ -1,0 +1,81 @@
+"""Agent processes forked from one warm parent (a zygote), as `dcc-swarm --spawn fork` starts them.
+
+An agent process that starts from scratch spends seconds of CPU importing torch and loading the TorchScript
+policy, and keeps about 270 MiB of private memory for it (torch's operator tables, the deserialised module,
+its warmed-up graphs). Forked from one parent that did that work once, every agent process shares those
+pages copy-on-write and starts in a fraction of a second; its own memory is then mostly its DDS participant.
+
+The zygote is multiprocessing's forkserver with this module preloaded: importing it in the forkserver
+loads the policy named in `ZYGOTE_ENV` (JSON, set by the launcher) and freezes the garbage collector's
+view of it, so that collections in the children do not write to (and so copy) the shared pages. Each
+child then runs `run_agent`: its own log, its own environment, its own name, and `dcc_agent`'s `main`.
+The forkserver holds no ROS context and no DDS participant: those are made after the fork, per child.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import json
+import os
+import signal
+import sys
+
+ZYGOTE_ENV = "DCC_ZYGOTE_POLICY"
+PR_SET_PDEATHSIG, PR_SET_NAME = 1, 15
+
+_preloaded: dict[tuple[str, str], object] = {}
+preload_error: str | None = None
+
+
+def _preload_from_env() -> None:
+    """In the forkserver: load and warm up the policy once (any failure is left for the child to report)."""
+    global preload_error
+    spec = os.environ.get(ZYGOTE_ENV)
+    if not spec:
+        return
+    try:
+        import torch  # noqa: F401 - imported here, once, for every child
+
+        from dcc_core.policy import configure_determinism, load_any_policy
+
+        from .agent_node import warm_up
+
+        cfg = json.loads(spec)
+        configure_determinism(1)
+        torch.set_grad_enabled(False)
+        policy = load_any_policy(cfg["policy"])
+        if cfg.get("shared_weights_dir"):
+            policy.share_weights(cfg["shared_weights_dir"])
+        warm_up(policy, cfg.get("comm_mode") or str(policy.comm_mode))
+        _preloaded[(os.path.realpath(cfg["policy"]), cfg.get("shared_weights_dir", ""))] = policy
+    except Exception as err:  # noqa: BLE001 - the child loads the policy itself and reports the error
+        preload_error = f"{type(err).__name__}: {err}"
+    gc.freeze()  # everything allocated so far stays out of the children's collections
+
+
+def preloaded_policy(path: str, shared_weights_dir: str) -> object | None:
+    """The policy the zygote loaded for (path, shared weights dir), or None (then load it as usual)."""
+    return _preloaded.get((os.path.realpath(path), shared_weights_dir))
+
+
+def run_agent(argv: list[str], env: dict[str, str], log_path: str, name: str) -> None:
+    """The forked child: log to `log_path`, take `env`, die with the forkserver, then `dcc_agent` main."""
+    fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout.reconfigure(line_buffering=True)
+    sys.stderr.reconfigure(line_buffering=True)
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)  # the forkserver dies with the launcher; its children follow
+    libc.prctl(PR_SET_NAME, name.encode()[:15])  # `ps -o comm` / psutil name(): which agent this is
+    os.setpgrp()
+    os.environ.clear()
+    os.environ.update(env)  # ROS_DOMAIN_ID, discovery, the swarm key: read by rcl at init, after this
+    from .agent_node import main
+
+    sys.exit(main(argv))
+
+
+_preload_from_env()
