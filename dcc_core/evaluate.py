@@ -1,13 +1,16 @@
 """``dcc-eval``: run a policy on test sets and report the paper's metrics per setting.
 
     dcc-eval --policy PATH|expert|follow --test-set FILE [FILE ...] [--cases N]
+    dcc-eval --policy PATH|expert|follow --map FILE.map --scen FILE.scen [FILE.scen ...] --agents 8 16 32 64
              [--comm-mode dcc|rr-n2|none] [--form batched|per-agent] [--json OUT] [--trace OUT.jsonl]
              [--workers K] [--max-steps T] [--expert-time-limit S] [--no-progress]
              [--shield none|cs-pibt] [--shield-stall-steps K] [--shield-top-priority]
 
 Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
 maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
-communication count (request pairs per episode).
+communication count (request pairs per episode). ``--map``/``--scen`` run MovingAI benchmarks
+(``dcc_core.maps``): one set per ``--agents`` count, one case per scenario (its first N agents); the step
+limit goes by the map's size (``dcc_core.world.default_max_steps``) unless ``--max-steps``.
 
 Policies implement ``EpisodePolicy`` (``reset`` per case, ``act`` per step returning actions and
 request pairs): a learned TorchScript policy or authors' state_dict (``dcc_core.policy.load_any_policy``),
@@ -246,14 +249,19 @@ def _run_task(task: tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool, in
 class TestSet:
     path: Path
     cases: list[testsets.Case]
+    name: str | None = None  # a set built from a map and scenarios: "{map stem}_{n}agents"
 
     @property
     def label(self) -> str:
-        return self.path.name.removesuffix(".gz").removesuffix(".pth")
+        return self.name or self.path.name.removesuffix(".gz").removesuffix(".pth")
 
     @property
     def map_size(self) -> int:
-        return int(self.cases[0][0].shape[0])
+        return int(max(self.cases[0][0].shape))
+
+    @property
+    def map_shape(self) -> tuple[int, int]:
+        return tuple(int(v) for v in self.cases[0][0].shape)
 
     @property
     def num_agents(self) -> int:
@@ -266,7 +274,7 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
     parsed = testsets.parse_testset_filename(test_set.path)
     density = parsed[2] if parsed else float(np.mean([c[0].mean() for c in test_set.cases]))
     return {
-        "test_set": str(test_set.path),
+        "test_set": test_set.name or str(test_set.path),
         "policy": spec.name,
         "comm_mode": comm_mode,
         "cases": len(results),
@@ -277,7 +285,8 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
         "map_size": test_set.map_size,
         "num_agents": test_set.num_agents,
         "density": density,
-        "max_steps": max_steps or default_max_steps(test_set.map_size),
+        "max_steps": max_steps or default_max_steps(*test_set.map_shape),
+        "map_shape": list(test_set.map_shape),
         "successes": int(sum(r.success for r in results)),
         "avg_case_s": float(np.mean([r.compute_s for r in results])),
         "shield": spec.shield.name,
@@ -293,7 +302,8 @@ def markdown_table(records: Sequence[dict]) -> str:
     lines = ["| test set | map | agents | cases | success rate | avg steps | avg requests |",
              "|---|---|---|---|---|---|---|"]
     for r in records:
-        lines.append(f"| {Path(r['test_set']).name} | {r['map_size']}x{r['map_size']} | {r['num_agents']} "
+        rows, cols = r.get("map_shape", (r["map_size"], r["map_size"]))  # printed width x height
+        lines.append(f"| {Path(r['test_set']).name} | {cols}x{rows} | {r['num_agents']} "
                      f"| {r['cases']} | {r['success_rate']:.3f} | {r['avg_steps']:.2f} | {r['avg_requests']:.2f} |")
     return "\n".join(lines) + "\n"
 
@@ -416,7 +426,11 @@ def _positive_float(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineErrorParser(prog="dcc-eval", description="Evaluate a MAPF policy on test sets.")
     parser.add_argument("--policy", required=True, help="TorchScript policy file, or 'expert' or 'follow'")
-    parser.add_argument("--test-set", type=Path, nargs="+", required=True, help="test-set files (.pth, .pth.gz)")
+    parser.add_argument("--test-set", type=Path, nargs="+", help="test-set files (.pth, .pth.gz)")
+    parser.add_argument("--map", type=Path, help="a MovingAI .map (with --scen and --agents)")
+    parser.add_argument("--scen", type=Path, nargs="+", help="MovingAI .scen files: one case each")
+    parser.add_argument("--agents", type=_positive_int, nargs="+", help="with --map: the first N agents of each "
+                        "scenario, one set per N")
     parser.add_argument("--cases", type=_positive_int, help="evaluate only the first N cases of each set")
     parser.add_argument("--comm-mode", choices=COMM_MODES, help="learned policies: default the policy's own")
     parser.add_argument("--form", choices=FORMS, help="learned policies: batched (default) or per-agent")
@@ -451,6 +465,17 @@ def load_sets(paths: Sequence[Path], cases: int | None) -> list[TestSet]:
     return sets
 
 
+def scenario_sets(map_path: Path, scen_paths: Sequence[Path], agent_counts: Sequence[int],
+                  cases: int | None) -> list[TestSet]:
+    """One set per agent count: every scenario's first N agents on the map (the MovingAI convention)."""
+    from dcc_core import maps
+
+    grid = maps.read_movingai_map(map_path)
+    scenarios = [maps.read_scenario(path) for path in scen_paths[:cases]]
+    return [TestSet(map_path, [maps.scenario_case(grid, s, n) for s in scenarios], f"{map_path.stem}_{n}agents")
+            for n in agent_counts]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -458,8 +483,15 @@ def main(argv: list[str] | None = None) -> int:
                       ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority))
     if spec.builtin and (args.comm_mode or args.form or args.shield != "none"):
         parser.error(f"--comm-mode, --form and --shield apply to learned policies, not to the built-in {spec.name!r}")
+    if (args.test_set is None) == (args.map is None):
+        parser.error("give --test-set FILE..., or --map FILE.map --scen FILE.scen... --agents N...")
+    if args.map is not None and (not args.scen or not args.agents):
+        parser.error("--map needs --scen and --agents")
+    if args.map is None and (args.scen or args.agents):
+        parser.error("--scen and --agents go with --map")
     try:
-        sets = load_sets(args.test_set, args.cases)
+        sets = (load_sets(args.test_set, args.cases) if args.test_set is not None
+                else scenario_sets(args.map, args.scen, args.agents, args.cases))
         records = evaluate(spec, sets, args.workers, args.trace, not args.no_progress, args.max_steps)
     except (ValueError, OSError) as error:
         message = f"{error.filename}: {error.strerror}" if isinstance(error, OSError) and error.strerror else error

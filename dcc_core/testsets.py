@@ -1,8 +1,12 @@
-"""Test sets in the published format: a pickled list of ``(map, starts, goals)`` int64 arrays.
+"""Test sets in the published format: a pickled list of ``(map, starts, goals)`` arrays.
 
 Files are named ``{m}length_{n}agents_{d}density.pth``; a ``.gz`` suffix means the same pickle,
-gzip-compressed (how this repository stores its own sets). ``load`` reads both and validates every
-case; unpickling only admits numpy arrays, so a file cannot run code.
+gzip-compressed (how this repository stores its own sets). ``load`` reads both, validates every case and
+returns int64 arrays; unpickling only admits numpy arrays, so a file cannot run code. A map may hold any
+integer, bool or real dtype whose values are exactly 0 and 1 (in the authors' files 199 of the 200 maps
+of a set are float32), and may be rectangular (scenarios converted by ``dcc_core.maps``). Starts must be
+distinct and goals distinct; a goal on another agent's start is allowed, as in the world and in MovingAI
+scenarios (the project's generator never draws one).
 
     python -m dcc_core.testsets generate --map-size 40 --agents 4 8 --density 0.3 --cases 200 \\
         --seed 40 --out data/testsets --gzip
@@ -26,7 +30,7 @@ from scipy import ndimage
 
 from dcc_core.expert import solve
 from dcc_core.instances import random_instance
-from dcc_core.world import default_max_steps, instance_problem
+from dcc_core.world import binary_grid, default_max_steps, instance_problem
 
 Case = tuple[np.ndarray, np.ndarray, np.ndarray]
 GZIP_MAGIC = b"\x1f\x8b"
@@ -74,6 +78,13 @@ def _as_int_array(value: object, what: str) -> np.ndarray:
     return array.astype(np.int64)
 
 
+def _as_map(value: object) -> np.ndarray:
+    array = np.asarray(value)
+    if array.ndim != 2:  # before the values, so a wrong shape is named as such
+        raise ValueError(f"map must be a 2-D array, got shape {array.shape}")
+    return binary_grid(array)  # the published float32 maps become int64 here, at the load boundary
+
+
 def validate_cases(cases: object) -> list[Case]:
     """Check a list of cases and return it as int64 arrays; ValueError naming the case and the problem."""
     if not isinstance(cases, (list, tuple)) or len(cases) == 0:
@@ -83,12 +94,10 @@ def validate_cases(cases: object) -> list[Case]:
         try:
             if not isinstance(case, (list, tuple)) or len(case) != 3:
                 raise ValueError("must be a (map, starts, goals) triple")
-            grid = _as_int_array(case[0], "map")
+            grid = _as_map(case[0])
             starts = _as_int_array(case[1], "starts")
             goals = _as_int_array(case[2], "goals")
-            if grid.ndim != 2 or grid.shape[0] != grid.shape[1]:
-                raise ValueError(f"map must be square (m, m), got shape {grid.shape}")
-            problem = instance_problem(grid, starts, goals, all_cells_distinct=True)
+            problem = instance_problem(grid, starts, goals, all_cells_distinct=False)
             if problem is not None:
                 raise ValueError(problem)
             # A file is one setting (one map size, one agent count), as its name says.
@@ -159,7 +168,7 @@ def unsolvable_cases(cases: Sequence[Case], max_cells: int = 60, time_limit_s: f
             if len(members) < 2 or sizes[label] > max_cells:
                 continue
             started = time.perf_counter()
-            plan = solve(grid, starts[members], goals[members], default_max_steps(grid.shape[0]), time_limit_s)
+            plan = solve(grid, starts[members], goals[members], default_max_steps(*grid.shape), time_limit_s)
             if plan is None and time.perf_counter() - started < time_limit_s:
                 found.append(index)
                 break

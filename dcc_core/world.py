@@ -37,9 +37,28 @@ MAX_STEPS_SMALL = 256  # maps up to 40x40 (the paper's test setting)
 MAX_STEPS_LARGE = 386  # larger maps (80x80 in the paper)
 
 
-def default_max_steps(map_size: int) -> int:
-    """Episode limit of the paper's test setting: 256 steps up to 40x40, 386 beyond."""
-    return MAX_STEPS_SMALL if map_size <= 40 else MAX_STEPS_LARGE
+def default_max_steps(rows: int, cols: int | None = None) -> int:
+    """Episode limit by map size: the paper's 256 steps up to 40x40 and 386 up to 80x80, measured by rows + cols
+    (a path's Manhattan span), so 256 while rows + cols <= 80, 386 while <= 160, and beyond that 386 scaled by
+    (rows + cols) / 160, rounded up (den520d's 256x257: 1238). ``cols`` defaults to ``rows`` (a square map)."""
+    span = rows + (rows if cols is None else cols)
+    if span <= 80:
+        return MAX_STEPS_SMALL
+    return MAX_STEPS_LARGE if span <= 160 else -(-MAX_STEPS_LARGE * span // 160)
+
+
+def binary_grid(values: object, what: str = "map") -> np.ndarray:
+    """``values`` as an int64 0/1 map: any integer, bool or real dtype is accepted when every value is exactly 0
+    or 1 (the authors' published maps are mostly float32); otherwise ValueError naming the first other value."""
+    array = np.asarray(values)
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{what} must hold numbers 0 and 1, got dtype {array.dtype}")
+    bad = ~((array == 0) | (array == 1))  # NaN is neither
+    if bad.any():
+        where = [int(i) for i in np.argwhere(bad)[0]]
+        raise ValueError(f"{what} values must be 0 (free) or 1 (obstacle), got {array[tuple(where)].item()!r} "
+                         f"at {where}")
+    return array.astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -196,7 +215,7 @@ class MAPFWorld:
         max_steps: int | None = None,
         rewards: Rewards | None = None,
     ) -> None:
-        grid = np.asarray(grid, dtype=np.int64)
+        grid = binary_grid(grid)  # a cast alone would turn 0.5 into a free cell
         starts = np.asarray(starts, dtype=np.int64)
         goals = np.asarray(goals, dtype=np.int64)
         problem = instance_problem(grid, starts, goals, all_cells_distinct=False)
@@ -205,7 +224,7 @@ class MAPFWorld:
         self.grid = grid
         self.goals = goals
         self.positions = starts.copy()
-        self.max_steps = default_max_steps(max(grid.shape)) if max_steps is None else int(max_steps)
+        self.max_steps = default_max_steps(*grid.shape) if max_steps is None else int(max_steps)
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         self.rewards = Rewards() if rewards is None else rewards

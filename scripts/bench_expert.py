@@ -8,6 +8,7 @@ markdown table: success rate, average steps (a failure counts the episode limit,
 median / p95 solve time, and the paper's centralized ODrM* steps for reference.
 
     .venv/bin/python scripts/bench_expert.py --cases 200 --workers 2
+    .venv/bin/python scripts/bench_expert.py --map-size 80 --agents 4 8 16 32 64 128 --methods lacam pibt
 """
 
 from __future__ import annotations
@@ -26,8 +27,11 @@ from dcc_core.grid import distance_maps
 from dcc_core.instances import random_instance
 from dcc_core.world import default_max_steps, resolve_moves
 
-# Paper, Table "40x40, density 0.3": average steps of the centralized ODrM*.
-ODRM_STEPS_40 = {4: 50.00, 8: 52.17, 16: 59.78, 32: 67.39, 64: 82.60}
+# Paper, Table "average steps", density 0.3: the centralized ODrM* on 40x40 and 80x80 maps.
+ODRM_STEPS = {
+    40: {4: 50.00, 8: 52.17, 16: 59.78, 32: 67.39, 64: 82.60},
+    80: {4: 93.40, 8: 104.92, 16: 114.75, 32: 121.31, 64: 134.42, 128: 143.84},
+}
 METHODS = ("lacam", "pibt", "pibt+swap")
 Case = tuple[np.ndarray, np.ndarray, np.ndarray]
 
@@ -106,7 +110,7 @@ def bench(cfg: BenchConfig) -> tuple[list[str], int]:
         for num_agents in cfg.agents:
             cases, source = load_cases(cfg, num_agents)
             bound = np.mean([lower_bound(c) for c in cases])
-            odrm = ODRM_STEPS_40.get(num_agents) if cfg.map_size == 40 else None
+            odrm = ODRM_STEPS.get(cfg.map_size, {}).get(num_agents)
             for method in cfg.methods:
                 jobs = [(method, case, max_steps, cfg.time_limit_s) for case in cases]
                 results = list(pool.map(_run_case_star, jobs, chunksize=4))

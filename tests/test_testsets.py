@@ -59,6 +59,34 @@ def test_reads_a_plain_pickle_like_the_published_files(tmp_path: Path, protocol:
     assert_same_cases(cases, testsets.load(path))
 
 
+def published_layout(cases: list, dtypes: list) -> list:
+    """The authors' files: a list of tuples whose maps change dtype from case to case (int64 first, then float32)."""
+    return [(grid.astype(dtype), starts, goals) for (grid, starts, goals), dtype in zip(cases, dtypes, strict=True)]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.bool_, np.uint8, np.int8])
+def test_maps_of_any_numeric_dtype_holding_0_and_1_load_as_int64(tmp_path: Path, dtype: type) -> None:
+    cases = small_cases()
+    path = write_pickle(tmp_path / "40length_3agents_0.3density.pth",
+                        published_layout(cases, [np.int64] + [dtype] * (len(cases) - 1)), protocol=2)
+    assert_same_cases(cases, testsets.load(path))
+
+
+def test_a_goal_on_another_agents_start_is_accepted(tmp_path: Path) -> None:
+    # The world allows it and MovingAI scenarios have it; only starts (and goals) must be distinct.
+    cases = _bad(small_cases(), 2, _goal_on_other_start)
+    assert_same_cases(cases, testsets.load(write_pickle(tmp_path / "g.pth", [tuple(c) for c in cases])))
+
+
+def test_rectangular_maps_load(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    grid = (rng.random((6, 11)) < 0.2).astype(np.float32)
+    grid[0, :4] = 0
+    cases = [(grid, np.array([[0, 0], [0, 1]]), np.array([[0, 3], [0, 2]]))]
+    loaded = testsets.load(write_pickle(tmp_path / "rect.pth", cases))
+    assert loaded[0][0].shape == (6, 11) and loaded[0][0].dtype == np.int64
+
+
 def test_filename_pattern() -> None:
     assert testsets.testset_filename(40, 16, 0.3) == "40length_16agents_0.3density.pth"
     assert testsets.testset_filename(80, 128, 0.3, compressed=True) == "80length_128agents_0.3density.pth.gz"
@@ -109,18 +137,27 @@ def _unreachable_goal(grid, starts, goals):
     return grid, np.array([[0, 0], [1, 0], [2, 0]]), np.array([[0, 9], [1, 1], [2, 1]])
 
 
+def _value_at(grid, value, dtype):
+    grid = grid.astype(dtype)
+    grid[0, 1] = value
+    return grid
+
+
 MALFORMED = [
-    ("non-square map", lambda g, s, t: (g[:, :-1], s, t), "map must be square"),
-    ("3-D map", lambda g, s, t: (g[None], s, t), "map must be square"),
+    ("3-D map", lambda g, s, t: (g[None], s, t), r"map must be a 2-D array, got shape \(1, 10, 10\)"),
+    ("1-D map", lambda g, s, t: (g.ravel(), s, t), r"map must be a 2-D array, got shape \(100,\)"),
     ("starts (n, 3)", lambda g, s, t: (g, np.concatenate([s, s[:, :1]], axis=1), t), "starts must have shape"),
     ("goals shape", lambda g, s, t: (g, s, t[:-1]), "goals must have the shape of starts"),
-    ("float map", lambda g, s, t: (g.astype(float), s, t), "map must hold integers"),
-    ("map values", lambda g, s, t: (g * 2, s, t), "map values must be 0"),
+    ("float starts", lambda g, s, t: (g, s.astype(float), t), "starts must hold integers"),
+    ("map values", lambda g, s, t: (g * 2, s, t), r"map values must be 0 \(free\) or 1 \(obstacle\), got 2 at"),
+    ("float map 0.5", lambda g, s, t: (_value_at(g, 0.5, np.float32), s, t), r"map values must be 0 .*, got 0.5 at \[0, 1\]"),
+    ("float map NaN", lambda g, s, t: (_value_at(g, np.nan, np.float64), s, t), r"map values must be 0 .*, got nan at \[0, 1\]"),
+    ("float map -1", lambda g, s, t: (_value_at(g, -1.0, np.float32), s, t), r"map values must be 0 .*, got -1.0 at \[0, 1\]"),
+    ("string map", lambda g, s, t: (g.astype(str), s, t), "map must hold numbers 0 and 1, got dtype <U"),
     ("start on obstacle", _start_on_obstacle, "start of agent 1 .* is on an obstacle"),
     ("goal off map", _goal_off_map, "goal of agent 2 .* is off the 10x10 map"),
     ("negative start", _negative_start, "start of agent 0 .* is off the"),
     ("duplicate starts", _duplicate_starts, "starts share cell"),
-    ("goal on another start", _goal_on_other_start, "starts and goals share cell"),
     ("unreachable goal", _unreachable_goal, "goal .* of agent 0 is unreachable"),
     ("not a triple", lambda g, s, t: (g, s), "must be a .map, starts, goals. triple"),
 ]
