@@ -21,6 +21,7 @@ from dcc_core.expert import PIBTLabeler
 from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
 from dcc_core.instances import Curriculum, CurriculumConfig, Setting, random_instance
 from dcc_core.model import DCCNet
+from dcc_core.teacher import PlanningTeacher, TeacherConfig
 from dcc_core.train.replay import Chunk, EpisodeRecorder, SequenceBatch, last_action_onehot
 from dcc_core.world import MAPFWorld
 
@@ -123,6 +124,7 @@ class EpisodeStat:
     steps: int
     agent0_return: float
     hard_start: bool = False  # restarted a recent failure (``CollectorConfig.hard_start_prob``)
+    expert_episode: bool = False  # driven by the planning teacher throughout (``CollectorConfig.expert_episode_prob``)
 
 
 @dataclass
@@ -131,8 +133,10 @@ class _EnvSlot:
     setting: Setting
     hidden: torch.Tensor
     recorder: EpisodeRecorder
-    labeler: PIBTLabeler | None
+    labeler: PIBTLabeler | PlanningTeacher | None
     agent0_return: float = 0.0
+    expert_left: float = 0  # steps the planning teacher still drives (inf: a whole expert episode)
+    expert_episode: bool = False
     hard_start: bool = False
     large_team: bool = False  # drawn beyond the curriculum (``CollectorConfig.large_team_prob``)
     history: list[np.ndarray] = field(default_factory=list)  # positions before each step
@@ -160,16 +164,27 @@ class CollectorConfig:
     # agents on its largest map. The test sets go to 64 agents, the curriculum stops at 16.
     large_team_prob: float = 0.0
     large_team_max: int = 32
+    # "pibt": one-step PIBT with running priorities labels every step, and ``expert_prob`` is per step.
+    # "plan": ``dcc_core.teacher.PlanningTeacher`` (LaCAM plans from the learner's configuration); the teacher
+    # drives whole windows of ``teacher.horizon`` steps with probability ``expert_prob`` each time it replans.
+    teacher: str = "pibt"
+    teacher_config: TeacherConfig = field(default_factory=TeacherConfig)
+    expert_episode_prob: float = 0.0  # "plan": share of episodes the teacher drives from start to end
+    # "plan": share of episodes that restart an earlier learner episode where the teacher's predicted finish time
+    # rose most (MAPF-GPT-DDG's window), the teacher driving their first ``ddg_expert_steps`` steps.
+    ddg_prob: float = 0.0
+    ddg_expert_steps: int = 32
 
 
 @dataclass
 class Collector:
     """``num_envs`` episodes stepped together: one batched network call per step for all of them.
 
-    Action choice per env step: with probability ``expert_prob`` the expert's joint action (DAgger's
-    mixture), else the network's greedy action with epsilon-random replacement (agent 0 only, or each
-    agent). Every visited state is labelled with the expert's action when ``label_with_expert``: PIBT
-    (with the swap technique) run alongside the rollout, ``dcc_core.expert.PIBTLabeler``.
+    Action choice per env step: the expert's joint action (DAgger's mixture: per step with probability
+    ``expert_prob`` for the PIBT teacher, by windows for the planning teacher), else the network's greedy
+    action with epsilon-random replacement (agent 0 only, or each agent). Visited states are labelled by the
+    teacher when ``label_with_expert``: PIBT (with the swap technique) run alongside the rollout
+    (``dcc_core.expert.PIBTLabeler``), or the planning teacher (``dcc_core.teacher.PlanningTeacher``).
     """
 
     config: CollectorConfig
@@ -180,13 +195,22 @@ class Collector:
     hard_starts: deque[tuple[Setting, np.ndarray, np.ndarray, np.ndarray]] = field(init=False)
     """(setting, grid, configuration, goals) of recent failures, oldest first; not saved in checkpoints."""
 
+    ddg_starts: deque[tuple[Setting, np.ndarray, np.ndarray, np.ndarray]] = field(init=False)
+    """(setting, grid, configuration, goals) at the start of learner episodes' worst windows, oldest first."""
+
     def __post_init__(self) -> None:
         self.hard_starts = deque(maxlen=self.config.hard_start_capacity)
+        self.ddg_starts = deque(maxlen=self.config.hard_start_capacity)
 
     def _new_slot(self) -> _EnvSlot:
         if self.hard_starts and self.rng.random() < self.config.hard_start_prob:
             setting, grid, starts, goals = self.hard_starts[int(self.rng.integers(len(self.hard_starts)))]
             return self._slot(setting, grid, starts, goals, hard_start=True)
+        if self.ddg_starts and self.rng.random() < self.config.ddg_prob:
+            setting, grid, starts, goals = self.ddg_starts[int(self.rng.integers(len(self.ddg_starts)))]
+            slot = self._slot(setting, grid, starts, goals, hard_start=True)
+            slot.expert_left = self.config.ddg_expert_steps
+            return slot
         settings = self.curriculum.settings
         if self.config.large_team_prob > 0 and self.rng.random() < self.config.large_team_prob:
             agents = int(self.rng.integers(max(a for a, _ in settings) + 1, self.config.large_team_max + 1))
@@ -199,14 +223,20 @@ class Collector:
         else:
             setting = self.curriculum.sample(self.rng)
         agents, size = setting
-        return self._slot(setting, *random_instance(self.rng, size, agents))
+        slot = self._slot(setting, *random_instance(self.rng, size, agents))
+        if self.config.teacher == "plan" and self.rng.random() < self.config.expert_episode_prob:
+            slot.expert_left, slot.expert_episode = float("inf"), True
+        return slot
 
     def _slot(self, setting: Setting, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
               hard_start: bool = False, large_team: bool = False) -> _EnvSlot:
         world = MAPFWorld(grid, starts, goals, max_steps=self.config.episode_limit)
         # PIBT run alongside the rollout (its running priorities break oscillations): the DAgger labeler.
-        labeler = None
-        if self.config.label_with_expert:
+        labeler: PIBTLabeler | PlanningTeacher | None = None
+        if self.config.label_with_expert and self.config.teacher == "plan":
+            labeler = PlanningTeacher(grid, goals, dist=world.goal_distances, config=self.config.teacher_config,
+                                      seed=int(self.rng.integers(2**31)))
+        elif self.config.label_with_expert:
             labeler = PIBTLabeler(grid, goals, dist=world.goal_distances, seed=int(self.rng.integers(2**31)),
                                   stall_steps=self.config.stall_steps)
         return _EnvSlot(world, setting, torch.zeros(world.num_agents, 256),
@@ -220,6 +250,27 @@ class Collector:
                           if not np.array_equal(history[t], history[t - 1])), 0)
         start = history[max(0, last_move - self.config.hard_start_rewind)]
         self.hard_starts.append((s.setting, s.world.grid, start, s.world.goals))  # the oldest drops out
+
+    def _expert_acts(self, s: _EnvSlot, labels: np.ndarray | None, expert_prob: float) -> bool:
+        """Whether the teacher's labels are this step's actions (DAgger's mixture)."""
+        if labels is None:
+            return False
+        if not isinstance(s.labeler, PlanningTeacher):
+            return bool(self.rng.random() < expert_prob)
+        if s.expert_left <= 0 and s.labeler.replanned and self.rng.random() < expert_prob:
+            s.expert_left = self.config.teacher_config.horizon  # one window of the fresh plan
+        if s.expert_left > 0 and bool((labels >= 0).all()):
+            s.expert_left -= 1
+            return True
+        return False
+
+    def _keep_ddg_start(self, s: _EnvSlot) -> None:
+        """Remember where a learner episode's predicted finish time rose most (the teacher's makespans)."""
+        if not isinstance(s.labeler, PlanningTeacher) or s.expert_episode:
+            return
+        window = s.labeler.worst_window()
+        if window is not None and window < len(s.history):
+            self.ddg_starts.append((s.setting, s.world.grid, s.history[window], s.world.goals))
 
     @torch.no_grad()
     def step(self, net: DCCNet, expert_prob: float = 0.0, epsilons: np.ndarray | float = 0.0
@@ -253,7 +304,7 @@ class Collector:
         for b, s in enumerate(self.slots):
             world, k = s.world, s.world.num_agents
             labels = None if s.labeler is None else s.labeler(world.positions)
-            if labels is not None and self.rng.random() < expert_prob:
+            if self._expert_acts(s, labels, expert_prob):
                 actions = labels.copy()
             else:
                 actions = greedy[b, :k].copy()
@@ -261,7 +312,7 @@ class Collector:
                 actions[:explore.size][explore] = self.rng.integers(NUM_ACTIONS, size=int(explore.sum()))
             last_act = world.last_actions.copy()
             before = world.positions.copy()
-            if self.config.hard_start_prob > 0:
+            if self.config.hard_start_prob > 0 or self.config.ddg_prob > 0:
                 s.history.append(before)
             result = world.step(actions)
             self.env_steps += 1
@@ -271,13 +322,16 @@ class Collector:
             s.hidden = hidden_next[b, :k].clone()
             if result.done or world.t >= world.max_steps:
                 chunks += s.recorder.finish()
-                stats.append(EpisodeStat(s.setting, bool(result.done), world.t, s.agent0_return, s.hard_start))
+                stats.append(EpisodeStat(s.setting, bool(result.done), world.t, s.agent0_return, s.hard_start,
+                                         s.expert_episode))
                 if self.config.hard_start_prob > 0 and not result.done:
                     s.history.append(world.positions.copy())
                     self._keep_hard_start(s)
+                if self.config.ddg_prob > 0:
+                    self._keep_ddg_start(s)
                 # A restarted failure is not a draw of its setting: it would bias the curriculum's pass rate.
-                # A large team's setting is not one of the curriculum's.
-                if self.config.report_to_curriculum and not (s.hard_start or s.large_team):
+                # A large team's setting is not one of the curriculum's, an expert episode not the learner's.
+                if self.config.report_to_curriculum and not (s.hard_start or s.large_team or s.expert_episode):
                     self.curriculum.report(s.setting, bool(result.done))
                 self.slots[b] = self._new_slot()
         return chunks, stats
@@ -375,7 +429,7 @@ class Counters:
         self.episodes += len(stats)
         self.hard_starts += sum(st.hard_start for st in stats)
         self.hard_starts_solved += sum(st.hard_start and st.success for st in stats)
-        return [(st.success, st.steps) for st in stats if not st.hard_start]
+        return [(st.success, st.steps) for st in stats if not (st.hard_start or st.expert_episode)]
 
     def restarts(self) -> str:
         """The progress line's restarted failures and how many were solved; empty when none were drawn."""

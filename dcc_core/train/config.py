@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from dcc_core.instances import CurriculumConfig
+from dcc_core.teacher import TeacherConfig
 
 
 @dataclass
@@ -108,6 +109,13 @@ class ImitationConfig:
     large_team_prob: float = 0.0
     large_team_max: int = 32
     stall_steps: int = 0  # > 0: label agents stalled that long off goal with an order they can observe
+    # "pibt": one-step PIBT labels every state (beta per step); "plan": the planning teacher (LaCAM plans from the
+    # learner's own configuration, ``dcc_core.teacher``), beta per window of ``plan.horizon`` steps.
+    teacher: str = "pibt"
+    plan: TeacherConfig = field(default_factory=TeacherConfig)
+    expert_episode_prob: float = 0.0  # "plan": share of episodes that are the teacher's own trajectories
+    ddg_prob: float = 0.0  # "plan": share of episodes restarting a learner episode's worst window (MAPF-GPT-DDG)
+    ddg_expert_steps: int = 32  # the teacher drives that many steps of such a restart
     # The expert drives early episodes, so the learner meets the big settings sooner with a short window.
     curriculum: CurriculumConfig = field(default_factory=lambda: CurriculumConfig(window=20, pass_rate=0.8))
 
@@ -181,9 +189,11 @@ class FinetuneConfig:
 # Fields that are shares or rates in [0, 1], and counts or divisors that must be positive; every other
 # number must be finite and >= 0 (no field of these configs takes a negative value).
 _UNIT_INTERVAL = {"pass_rate", "beta", "beta_start", "beta_end", "ema_decay", "gamma", "lr_gamma"}
+TEACHERS = ("pibt", "plan")
 _POSITIVE = {"num_envs", "batch_size", "seq_len", "chunk_len", "capacity", "dataset_capacity", "num_threads",
              "num_actors", "temperature", "imitation_temperature", "window", "size_step", "start_agents",
-             "start_size", "max_agents", "max_size", "hidden_size", "learn_len"}
+             "start_size", "max_agents", "max_size", "hidden_size", "learn_len", "horizon",
+             "relabel_every", "time_limit_s", "max_plan_steps"}
 
 
 def flag_name(path: str) -> str:
@@ -209,6 +219,9 @@ def check(config: Any, prefix: str = "") -> None:
             raise ValueError(f"{flag} must be positive, got {value}")
         elif value < 0:
             raise ValueError(f"{flag} must be >= 0, got {value}")
+    teacher = getattr(config, "teacher", "pibt")
+    if teacher not in TEACHERS:
+        raise ValueError(f"--teacher must be one of {', '.join(TEACHERS)}, got {teacher!r}")
     _check_large_teams(config)
 
 

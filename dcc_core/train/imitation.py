@@ -65,7 +65,9 @@ class ImitationTrainer:
                             n_step=0, comm_mode=config.comm_mode, label_with_expert=True,
                             frontier_prob=config.frontier_prob, hard_start_prob=config.hard_start_prob,
                             large_team_prob=config.large_team_prob, large_team_max=config.large_team_max,
-                            stall_steps=config.stall_steps),
+                            stall_steps=config.stall_steps, teacher=config.teacher, teacher_config=config.plan,
+                            expert_episode_prob=config.expert_episode_prob, ddg_prob=config.ddg_prob,
+                            ddg_expert_steps=config.ddg_expert_steps),
             self.curriculum, self.rng)
         self.updates = 0
         self.counters = Counters()
@@ -183,7 +185,14 @@ def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None,
     if resume is not None:
         trainer.load_state_dict(load_checkpoint(resume))
     elif init_from is not None:
-        trainer.net.load_state_dict(load_checkpoint(init_from)["model"])
+        state = load_checkpoint(init_from)
+        trainer.net.load_state_dict(state["model"])
+        if trainer.ema is not None:
+            trainer.ema.load({"model": state["model"]})
+        if "curriculum" in state:  # continue from what the earlier run unlocked, judged by this run's window
+            trainer.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]),
+                                                   config.curriculum)
+            trainer.collector.curriculum = trainer.curriculum
     train_loop(trainer, config, Path(run_dir))
     return trainer
 
