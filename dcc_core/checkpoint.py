@@ -3,7 +3,7 @@
 The authors publish ``128000.pth``: a plain ``state_dict`` whose keys and shapes are exactly those of
 :class:`dcc_core.model.DCCNet`. ``dcc-import-checkpoint SRC.pth DST.pt [--comm-mode dcc]`` checks it key
 by key and writes the TorchScript policy file that evaluation and the ROS agents load;
-``dcc_core.policy.load_any_policy`` does the same conversion in memory.
+:func:`load_any_policy` does the same conversion in memory.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ import pickle
 import re
 import sys
 import warnings
-import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -21,7 +20,8 @@ import torch
 from torch import Tensor
 
 from dcc_core.model import COMM_MODES, DCCNet, count_parameters
-from dcc_core.policy import export_policy
+from dcc_core.per_agent import check_comm_mode
+from dcc_core.policy_file import Policy, export_policy, is_torchscript_archive, load_policy, script_policy
 
 MAX_NAMED_KEYS = 12  # keep the one-line refusal readable for a completely foreign file
 
@@ -58,10 +58,8 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
-    if zipfile.is_zipfile(path):
-        with zipfile.ZipFile(path) as archive:
-            if any(name.endswith("/constants.pkl") for name in archive.namelist()):
-                raise ValueError(f"{path} is a TorchScript file (already a policy?), not a state_dict")
+    if is_torchscript_archive(path):
+        raise ValueError(f"{path} is a TorchScript file (already a policy?), not a state_dict")
     try:
         with warnings.catch_warnings():  # not a state_dict: our one-line error alone, without torch's notice
             warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
@@ -98,11 +96,19 @@ def net_from_state_dict_file(path: str | Path) -> DCCNet:
 
 def import_checkpoint(src: str | Path, dst: str | Path, comm_mode: str = "dcc") -> Path:
     """Convert the state_dict file ``src`` into the policy file ``dst``."""
-    if comm_mode not in COMM_MODES:
-        raise ValueError(f"comm_mode must be one of {', '.join(COMM_MODES)}; got {comm_mode!r}")
+    check_comm_mode(comm_mode)
     if Path(src).resolve() == Path(dst).resolve():
         raise ValueError(f"source and destination are the same file {src}")
     return export_policy(net_from_state_dict_file(src), dst, comm_mode)
+
+
+def load_any_policy(path: str | Path, comm_mode: str = "dcc") -> Policy:
+    """A policy file, or a state_dict in the authors' format (``128000.pth``) converted on the fly
+    (``comm_mode`` applies to the latter only; a policy file keeps its own)."""
+    path = Path(path)
+    if path.is_file() and not is_torchscript_archive(path):
+        return Policy(script_policy(net_from_state_dict_file(path), comm_mode), path)
+    return load_policy(path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

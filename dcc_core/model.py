@@ -1,13 +1,13 @@
 """The DCC network with the authors' module names and state_dict keys, and its batched decision step.
 
-One decision step (docs/interfaces.md, shared notes "One decision step"):
+One decision step (docs/reference.md, "One decision step"; docs/interfaces.md):
 encoder + previous action + ``recurrent`` GRUCell -> ``e``; the decision causal unit picks whom each
 agent requests (``dcc``), or the two nearest FOV neighbours (``rr-n2``), or nobody (``none``); a request
 round (receivers attend over their requesters) and a reply round (requesters attend over whom they
 requested) update ``e``; the dueling Q head on the result gives the action, and the result is the next
 hidden state.
 
-Everything here is TorchScript-compatible: ``dcc_core.policy`` scripts a subclass of :class:`DCCNet`
+Everything here is TorchScript-compatible: ``dcc_core.per_agent.DCCPolicy`` subclasses :class:`DCCNet`
 so that the batched step travels in the same policy file as the per-agent form.
 """
 
@@ -127,6 +127,7 @@ class DCCNet(nn.Module):
         self.fov_size = FOV_SIZE
         self.num_actions = NUM_ACTIONS
         self.rr_num_neighbours = RR_NUM_NEIGHBOURS
+        self.comm_modes = list(COMM_MODES)
         self.obs_encoder = nn.Sequential(
             nn.Conv2d(OBS_CHANNELS, 64, 3, 1), nn.LeakyReLU(0.2),
             nn.Conv2d(64, 128, 3, 1), nn.LeakyReLU(0.2),
@@ -272,7 +273,8 @@ class DCCNet(nn.Module):
                 elif comm_mode == "none":
                     request_mask = torch.zeros_like(fov)
                 else:
-                    raise ValueError("comm_mode must be one of dcc, rr-n2, none; got '" + comm_mode + "'")
+                    raise ValueError("comm_mode must be one of " + ", ".join(self.comm_modes) + "; got '"
+                                     + comm_mode + "'")
             else:
                 if list(request_mask.shape) != list(fov.shape) or request_mask.dtype != torch.bool:
                     raise ValueError("request_mask must be a bool tensor of shape (B, n, n) = "

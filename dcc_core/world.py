@@ -1,6 +1,6 @@
 """The classical MAPF grid world of the authors' implementation (DHC/DCC), numpy-vectorized.
 
-Rules (``shared/notes/dcc-reference-facts.md``): all agents move at once; conflicts are resolved by
+Rules (docs/reference.md, "Grid world"): all agents move at once; conflicts are resolved by
 ``resolve_moves`` in the order of the reference implementation; observations are (6, 9, 9) boolean
 windows (other agents, obstacles, four DHC heuristic channels) with off-map cells 0 in every channel.
 

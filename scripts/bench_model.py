@@ -16,8 +16,8 @@ communication) and ``lively`` (``make_lively``: agents move and request each oth
 
 Every figure is the median of ``--runs`` timed repetitions after one warm-up, under
 ``torch.inference_mode`` (as ``dcc-eval`` runs both forms). The ``compute / batched`` column is the sum of
-per-agent work over the batched step; the issue's bar for it is 2x (``PER_AGENT_BAR``), checked in the
-last line.
+per-agent work over the batched step; the design target for it is at most 2x (``PER_AGENT_LIMIT``),
+checked in the last line.
 
     .venv/bin/python scripts/bench_model.py --runs 7
 """
@@ -43,7 +43,7 @@ from dcc_core.policy import Policy, export_policy, load_policy, per_agent_step
 from dcc_core.world import MAPFWorld
 
 AUTHORS_MS_AT_64 = 26.0  # authors' batched code, 64 agents, one thread, untrained weights (published figure)
-PER_AGENT_BAR = 2.0  # the sum of per-agent work for a step must stay within 2x of the batched form
+PER_AGENT_LIMIT = 2.0  # the sum of per-agent work for a step must stay within 2x of the batched form
 
 
 @dataclass(frozen=True)
@@ -206,8 +206,9 @@ def bench_latency(policy: Policy, runs: int) -> list[tuple[str, float]]:
     return rows
 
 
-STREAMED_LAYERS = (("conv1", 0, 49), ("conv2", 2, 25), ("conv3", 4, 9), ("conv4", 6, 1),
-                   ("GRU input map", 8, 1), ("GRU hidden map", 9, 1))  # (name, per-agent operand, rows)
+STREAMED_LAYERS = (("conv1", "conv1", 49), ("conv2", "conv2", 25), ("conv3", "conv3", 9), ("conv4", "conv4", 1),
+                   ("GRU input map", "gru_obs", 1), ("GRU hidden map", "gru_hidden", 1))
+# (name, field of the per-agent encoder layout, rows)
 
 
 def bench_weight_streaming(policy: Policy, runs: int, copies: int = 8) -> list[tuple[str, float, int, float, float]]:
@@ -215,11 +216,12 @@ def bench_weight_streaming(policy: Policy, runs: int, copies: int = 8) -> list[t
     again: in L2 when it fits) and cold (cycling through ``copies`` copies, so that each call reads its
     weights from L3 as a ``propose`` does: together they are larger than L2). Rows (name, MB, rows, hot
     us, cold us)."""
-    operands = policy.module.per_agent_weights
+    encoder = policy.module.per_agent_weights.encoder
     rows = []
-    for name, k, m in STREAMED_LAYERS:
-        weight = operands[k]
-        hot, cold = _linear_hot_cold(weight, operands[k + 1] if k < 8 else None, m, runs * 200, copies)
+    for name, field, m in STREAMED_LAYERS:
+        operand = getattr(encoder, field)
+        weight, bias = (operand.weight, operand.bias) if hasattr(operand, "bias") else (operand, None)
+        hot, cold = _linear_hot_cold(weight, bias, m, runs * 200, copies)
         rows.append((name, weight.numel() * 4 / 1e6, m, 1000 * hot, 1000 * cold))
     return rows
 
@@ -283,9 +285,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nbatched at 64 agents (default weights): {at_64[0].batched_ms:.1f} ms; authors-style on this machine "
               f"{at_64[0].authors_ms:.1f} ms; published authors' figure {AUTHORS_MS_AT_64:.0f} ms")
     ratios = [r.per_agent_sum_ms / r.batched_ms for r in rows]
-    over = [f"{r.weights} n={r.agents} ({q:.2f})" for r, q in zip(rows, ratios, strict=True) if q > PER_AGENT_BAR]
-    print(f"sum of per-agent work / batched: {min(ratios):.2f}-{max(ratios):.2f} (bar {PER_AGENT_BAR:.0f}x); "
-          + (f"over the bar: {', '.join(over)}" if over else "all within the bar"))
+    over = [f"{r.weights} n={r.agents} ({q:.2f})" for r, q in zip(rows, ratios, strict=True) if q > PER_AGENT_LIMIT]
+    print(f"sum of per-agent work / batched: {min(ratios):.2f}-{max(ratios):.2f} (limit {PER_AGENT_LIMIT:.0f}x); "
+          + (f"over the limit: {', '.join(over)}" if over else "all within the limit"))
     return 0
 
 

@@ -171,7 +171,7 @@ def test_per_agent_weights_stay_out_of_the_state_dict_and_follow_the_weights(liv
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         raw = torch.jit.load(str(policy_file))
-    assert raw.per_agent_weights[0].numel() == 0
+    assert not raw.is_prepared()
     assert all(torch.equal(a, b) for a, b in zip(per_agent_step(raw, *args), expected, strict=True))
     # load_state_dict drops the layout of the old weights
     eager.eval()
@@ -182,6 +182,27 @@ def test_per_agent_weights_stay_out_of_the_state_dict_and_follow_the_weights(liv
     fresh.eval()
     assert all(torch.equal(a, b) for a, b in zip(per_agent_step(eager, *args), per_agent_step(fresh, *args),
                                                  strict=True))
+
+
+SHIPPED_POLICY = ROOT / "models" / "dcc_policy.pt"
+
+
+@pytest.mark.skipif(not SHIPPED_POLICY.is_file(), reason="no shipped policy file")
+def test_a_shipped_file_and_its_re_export_give_the_same_bits(tmp_path: Path) -> None:
+    # The shipped file runs the kernels' code of the dcc_core that wrote it; re-exported, the same
+    # weights run this dcc_core's: the per-agent outputs must not change by a bit, shared weights included.
+    shipped = load_policy(SHIPPED_POLICY)
+    net = DCCNet().eval()
+    net.load_state_dict(shipped.state_dict())
+    again = load_policy(export_policy(net, tmp_path / "again.pt", comm_mode=shipped.comm_mode))
+    shipped.share_weights(tmp_path / "shm")
+    requests = 0
+    for inputs in world_states(net, seed=18, map_size=12, num_agents=24, steps=6):
+        args = (inputs.obs, inputs.last_act, inputs.positions, inputs.hidden, "dcc")
+        old, new = per_agent_step(shipped, *args), per_agent_step(again, *args)
+        assert all(torch.equal(a, b) for a, b in zip(old, new, strict=True))
+        requests += len(new[2])
+    assert requests > 0  # the messages' kernels ran too
 
 
 def test_per_agent_functions_edge_cases(policy: Policy, lively_net: DCCNet) -> None:
