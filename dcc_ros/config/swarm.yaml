@@ -5,10 +5,13 @@ dcc_sim:
     num_agents: 8
     seed: 0
     density: 0.3
-    max_steps: 0          # 0: 256 up to 40x40, 386 beyond (the paper's limits)
+    max_steps: 0          # 0: by size, 256 up to 40x40, 386 up to 80x80 (the paper's), more beyond
     step_deadline_s: 10.0
     lost_after_steps: 2
     resolution: 1.0       # metres per cell of the OccupancyGrid
+    origin_x: 0.0         # metres: the map frame's point at cell (0, 0)'s corner
+    origin_y: 0.0
+    instance_file: ""     # .npz of grid, starts, goals (dcc-swarm --map writes one); else test_set or random
     executor: events      # every node: events (rclpy's C++ EventsExecutor) or single (SingleThreadedExecutor)
 dcc_monitor:
   ros__parameters:
