@@ -33,6 +33,14 @@ BIN = ROOT / ".venv" / "bin"
 ROLES = {"dcc_ros.agent_node": "agents", "dcc_ros.sim_node": "sim", "dcc_ros.monitor_node": "monitor"}
 
 
+def role_of(child: psutil.Process) -> str | None:
+    """agents / sim / monitor; agent processes forked by the zygote are told by their name (dcc_agent...)."""
+    if child.name().startswith("dcc_agent"):
+        return "agents"
+    cmd = " ".join(child.cmdline())
+    return next((r for key, r in ROLES.items() if key in cmd), None)
+
+
 def sample_children(root_pid: int, trace: Path, stop: threading.Event, pss: dict[int, float],
                     cpu: list[tuple[int, dict[str, float]]]) -> None:
     """Peak PSS (MiB) of every agent process under the launcher, and (steps done, CPU seconds per role)
@@ -45,8 +53,7 @@ def sample_children(root_pid: int, trace: Path, stop: threading.Event, pss: dict
         roles: dict[str, float] = {}
         try:
             for child in launcher.children(recursive=True):
-                cmd = " ".join(child.cmdline())
-                role = next((r for key, r in ROLES.items() if key in cmd), None)
+                role = role_of(child)
                 if role is None:
                     continue
                 t = child.cpu_times()
@@ -71,10 +78,12 @@ def cpu_ms_per_step(samples: list[tuple[int, dict[str, float]]]) -> dict[str, fl
 
 
 def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_process: int, executor: str,
-              shared: str, qos: str, out: Path, env: dict[str, str]) -> dict:
+              shared: str, qos: str, out: Path, env: dict[str, str], discovery: str = "auto",
+              spawn: str = "fork") -> dict:
     cmd = [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
            "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
            "--executor", executor, "--shared-weights" if shared == "on" else "--no-shared-weights",
+           "--discovery", discovery, "--spawn", spawn,
            "--out", str(out), "--quiet", "--start-timeout", "300"] + (["--best-effort"] if qos == "best-effort" else [])
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -92,11 +101,29 @@ def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_proce
     return {"success": summary["success"], "steps": summary["steps"],
             "step_ms_median": summary["step_time_ms"]["median"], "step_ms_p95": summary["step_time_ms"]["p95"],
             "matched_after_s": summary.get("start_wait_s", 0.0), "wall_s": round(time.monotonic() - t0, 1),
+            "discovery": summary.get("discovery", ""), "start_phases": summary.get("start_phases", {}),
+            "agents_up_s": agents_up_s(out / "logs"),
             "pss_mib_per_agent_process": round(statistics.median(pss.values()), 1) if pss else None,
             "requests_per_step": round(summary["requests"] / steps, 2),
             "messages_per_step": round(summary["messages"] / steps, 2),
             "bytes_per_step": round(summary["bytes"] / steps, 1), "timeouts": summary["timeouts"],
             "cpu_ms_per_step": cpu_ms_per_step(cpu)}
+
+
+def agents_up_s(logs: Path) -> float | None:
+    """Seconds from the simulator's start until the last agent process had its policy loaded (from the ROS log
+    time stamps): the process-start part of the start, before any discovery of the agents' own endpoints."""
+    def stamp(path: Path, text: str) -> float | None:
+        for line in path.read_text(errors="replace").splitlines():
+            if text in line and line.startswith("[INFO] ["):
+                return float(line.split("[")[2].split("]")[0])
+        return None
+
+    sim = stamp(logs / "sim.log", "waiting for the agents")
+    ups = [stamp(p, "ready (") for p in logs.glob("dcc_agent*.log")]
+    if sim is None or not ups or None in ups:
+        return None
+    return round(max(ups) - sim, 2)
 
 
 def in_process_ms_per_step(policy_path: Path, test_set: Path, mode: str, max_steps: int) -> float:
@@ -141,6 +168,10 @@ def main() -> int:
                     help="a checkout of another revision (git worktree add DIR REV): alternate runs of its dcc_ros "
                          "and dcc_core packages with this tree's, same settings, and report both "
                          "(dcc_msgs: the installed one)")
+    ap.add_argument("--discovery", nargs="+", default=["auto"], choices=["auto", "server", "simple"],
+                    help="discovery modes to compare (dcc-swarm --discovery), e.g. server simple")
+    ap.add_argument("--spawn", nargs="+", default=["fork"], choices=["fork", "exec"],
+                    help="how agent processes start (dcc-swarm --spawn), e.g. fork exec")
     ap.add_argument("--runs", type=int, default=1, help="swarm runs per setting (the median is reported)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
     args = ap.parse_args()
@@ -154,7 +185,8 @@ def main() -> int:
         test_set = ROOT / "data" / "testsets" / f"40length_{n}agents_0.3density.pth.gz"
         for mode in args.modes:
             baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps)
-            for executor, shared, qos in itertools.product(args.executors, args.shared_weights, args.qos):
+            for executor, shared, qos, discovery, spawn in itertools.product(
+                    args.executors, args.shared_weights, args.qos, args.discovery, args.spawn):
                 trees = {"this tree": env}
                 if args.against_tree is not None:
                     other = args.against_tree.resolve()
@@ -166,26 +198,28 @@ def main() -> int:
                         with tempfile.TemporaryDirectory() as tmp:
                             runs[tree].append(run_swarm(args.policy, test_set, mode, args.max_steps,
                                                         args.agents_per_process, executor, shared, qos,
-                                                        Path(tmp) / "swarm", trees[tree]))
+                                                        Path(tmp) / "swarm", trees[tree], discovery, spawn))
                 for tree, tree_runs in runs.items():
                     swarm = sorted(tree_runs, key=lambda r: r["step_ms_median"])[len(tree_runs) // 2]
                     row = {"agents": n, "mode": mode, "executor": executor, "shared_weights": shared, "qos": qos,
-                           "tree": tree, **swarm, "in_process_ms_per_step": round(baseline, 2),
+                           "spawn": spawn, "tree": tree, **swarm, "in_process_ms_per_step": round(baseline, 2),
                            "ratio": round(swarm["step_ms_median"] / baseline, 2) if baseline else None}
                     rows.append(row)
                     print(json.dumps(row), flush=True)
-    header = ("| N | tree | mode | executor | shared weights | QoS | steps | step ms median | p95 | in-process ms "
-              "| ratio "
-              "| matched after s | PSS MiB/process | requests/step | messages/step | bytes/step | timeouts "
+    header = ("| N | tree | mode | executor | shared weights | QoS | spawn | discovery | steps | step ms median | p95 "
+              "| in-process ms | ratio "
+              "| agents up after s | matched after s | PSS MiB/process | requests/step | messages/step | bytes/step "
+              "| timeouts "
               "| CPU ms/step: agents / sim / monitor |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for r in rows:
         lines.append(f"| {r['agents']} | {r['tree']} | {r['mode']} | {r['executor']} | {r['shared_weights']} "
-                     f"| {r['qos']} "
+                     f"| {r['qos']} | {r['spawn']} | {r['discovery']} "
                      f"| {r['steps']} "
                      f"| {r['step_ms_median']:.1f} "
                      f"| {r['step_ms_p95']:.1f} "
-                     f"| {r['in_process_ms_per_step']:.1f} | {r['ratio']} | {r['matched_after_s']:.1f} "
+                     f"| {r['in_process_ms_per_step']:.1f} | {r['ratio']} | {r['agents_up_s']} "
+                     f"| {r['matched_after_s']:.1f} "
                      f"| {r['pss_mib_per_agent_process']} | {r['requests_per_step']} | {r['messages_per_step']} "
                      f"| {r['bytes_per_step']} | {r['timeouts']} "
                      f"| {' / '.join(str(r['cpu_ms_per_step'].get(k, '-')) for k in ('agents', 'sim', 'monitor'))} |")

@@ -4,8 +4,9 @@ Subscribes (raw CDR, so bytes are the bytes on the wire) to every agent's reques
 the episode status. Per step it counts requests (a Request carrying a message), declines, replies,
 messages and bytes, writes one JSON line per step (`comm_steps.jsonl`, flushed per line) and publishes
 dcc_msgs/CommStats; at the end it writes `comm_pairs.csv` (per agent pair) and `monitor_summary.json`.
-With `bag_path` it also records the protocol topics to a rosbag2 file (pure-Python `rosbags` writer)
-that `ros2 bag info/play` reads.
+With `bag_path` it also records the protocol topics to a rosbag2 (pure-Python `rosbags` writer) that
+`ros2 bag info/play` and Foxglove read: MCAP, as Jazzy's rosbag2 stores by default, or sqlite3
+(`bag_storage`).
 """
 
 from __future__ import annotations
@@ -63,18 +64,24 @@ def msg_definitions_dir() -> Path:
         return Path(sys.prefix) / "share" / "dcc_msgs" / "msg"
 
 
-class BagRecorder:
-    """Writes raw CDR messages to a rosbag2 (sqlite3) with the dcc_msgs definitions embedded."""
+BAG_STORAGES = ("mcap", "sqlite3")
 
-    def __init__(self, path: Path, topics: list[tuple[str, str]]) -> None:
-        from rosbags.rosbag2 import Writer
+
+class BagRecorder:
+    """Writes raw CDR messages to a rosbag2 (MCAP or sqlite3) with the dcc_msgs definitions embedded."""
+
+    def __init__(self, path: Path, topics: list[tuple[str, str]], storage: str = "mcap") -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
         store = get_typestore(Stores.ROS2_JAZZY)
         share = msg_definitions_dir()
         for name in ("Request", "Reply", "EpisodeStatus"):
             store.register(get_types_from_msg((share / f"{name}.msg").read_text(), f"dcc_msgs/msg/{name}"))
-        self.writer = Writer(path, version=8)
+        if storage not in BAG_STORAGES:
+            raise ValueError(f"bag_storage must be one of {', '.join(BAG_STORAGES)}, got {storage!r}")
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self.writer = Writer(path, version=8, storage_plugin=plugin)  # version 8: Jazzy's metadata
         self.writer.open()
         self.connections = {topic: self.writer.add_connection(topic, msgtype, typestore=store)
                             for topic, msgtype in topics}
@@ -92,6 +99,7 @@ class MonitorNode(Node):
         self.declare_parameter("num_agents", 8)
         self.declare_parameter("out_dir", "")
         self.declare_parameter("bag_path", "")
+        self.declare_parameter("bag_storage", "mcap")  # mcap (Jazzy's default) or sqlite3
         self.declare_parameter("best_effort", False)
         n = int(self.get_parameter("num_agents").value)
         out = str(self.get_parameter("out_dir").value)
@@ -118,7 +126,9 @@ class MonitorNode(Node):
         bag = str(self.get_parameter("bag_path").value)
         topics = [(request_topic(i), "dcc_msgs/msg/Request") for i in range(n)]
         topics += [(reply_topic(i), "dcc_msgs/msg/Reply") for i in range(n)]
-        self.bag = BagRecorder(Path(bag), topics + [(STATUS_TOPIC, "dcc_msgs/msg/EpisodeStatus")]) if bag else None
+        storage = str(self.get_parameter("bag_storage").value)
+        self.bag = (BagRecorder(Path(bag), topics + [(STATUS_TOPIC, "dcc_msgs/msg/EpisodeStatus")], storage)
+                    if bag else None)
         qos = inbox_qos(best_effort)
         for i in range(n):
             req_t, rep_t = request_topic(i), reply_topic(i)

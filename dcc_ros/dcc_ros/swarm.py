@@ -34,6 +34,7 @@ from pathlib import Path
 
 import yaml
 
+from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS
 from dcc_ros.common import EXECUTORS, SWARM_KEY_ENV
 
@@ -135,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--poses", help="with a nav2 --map: YAML list of {start: [x, y], goal: [x, y]} in metres")
     ap.add_argument("--seed", type=int, default=0, help="random instance: seed")
     ap.add_argument("--density", type=float, default=0.3, help="random instance: obstacle density")
-    ap.add_argument("--comm-mode", choices=["dcc", "rr-n2", "none"], default=None,
+    ap.add_argument("--comm-mode", choices=COMM_MODES, default=None,
                     help="override the policy file's comm mode")
     ap.add_argument("--agents-per-process", type=int, default=1, help="agent nodes hosted by one process")
     ap.add_argument("--episodes", type=int, default=1)
@@ -150,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fault injection: each agent delays incoming requests and replies by this many seconds")
     ap.add_argument("--best-effort", action="store_true", help="best-effort QoS on the protocol topics")
     ap.add_argument("--bag", action="store_true", help="record the protocol topics to OUT/bag (rosbag2)")
+    ap.add_argument("--bag-storage", choices=["mcap", "sqlite3"], default="mcap",
+                    help="rosbag2 storage of --bag: mcap (Jazzy's default, Foxglove opens it) or sqlite3")
     ap.add_argument("--markers", action="store_true", help="agents publish visualization_msgs/MarkerArray")
     ap.add_argument("--respawn", action="store_true", help="restart agent processes that die")
     ap.add_argument("--pose-source", choices=["grid", "robots"], default="grid",
@@ -174,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--discovery-server", metavar="HOST:PORT", default="",
                     help="with --discovery server: use this running discovery server (other hosts' swarm members "
                          "use it too) instead of starting one on 127.0.0.1")
+    ap.add_argument("--agents-here", default="all", metavar="IDS",
+                    help="which agents this launcher runs: all, none, or ids like 0-3,8 (a swarm across hosts runs "
+                         "the rest on other hosts, each with its own dcc-swarm --no-sim)")
+    ap.add_argument("--no-sim", action="store_true",
+                    help="run no simulator or monitor here (another host does): only --agents-here, until the "
+                         "simulator's status says the run ended")
     ap.add_argument("--spawn", choices=["fork", "exec"], default="fork",
                     help="fork: agent processes are forked from one parent that loaded torch and the policy once "
                          "(fast start, pages shared); exec: each agent process starts its own interpreter")
@@ -214,6 +223,7 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
                shield_stall_steps=getattr(args, "shield_stall_steps", DEFAULT_STALL_STEPS),
                shield_top_priority=getattr(args, "shield_top_priority", False))
     monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
+               "bag_storage": args.bag_storage,
                "best_effort": args.best_effort}
     agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
@@ -293,6 +303,28 @@ def summarize(out: Path, started: float) -> dict:
     return summary
 
 
+def agents_here(spec: str, n: int) -> list[int]:
+    """--agents-here: 'all', 'none' or ids like '0-3,8' (each in range) -> the sorted ids."""
+    if spec == "all":
+        return list(range(n))
+    if spec == "none":
+        return []
+    try:
+        ids: set[int] = set()
+        for part in filter(None, (p.strip() for p in spec.split(","))):
+            lo, _, hi = part.partition("-")
+            ids.update(range(int(lo), int(hi or lo) + 1))
+        if not ids:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--agents-here must be all, none or ids like 0-3,8, got {spec!r}") from None
+    chosen = sorted(ids)
+    if chosen[0] < 0 or chosen[-1] >= n:
+        raise ValueError(f"--agents-here names agent {chosen[0] if chosen[0] < 0 else chosen[-1]}, "
+                         f"but the instance has {n}")
+    return chosen
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
     """A UDP port nobody on `host` listens on now (for this run's discovery server)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -353,6 +385,9 @@ class Launcher:
         self.failure: str | None = None
         self.episode_started = False
         self.discovery_server: Child | None = None  # this run's Fast DDS discovery server, if it started one
+        self.sim_child: Child | None = None  # None: the simulator runs on another host (--no-sim)
+        self.ended_episodes: set[int] = set()  # episodes the simulator's status reported ended
+        self.sim_aborted = False
 
     def spawn_all(self, n: int, files: dict[str, Path], env: dict[str, str], server_argv: list[str] | None = None
                   ) -> None:
@@ -364,23 +399,27 @@ class Launcher:
             self.discovery_server.start(env)
         # With a discovery server, the monitor is a super client: it learns every endpoint, as `ros2 bag` would.
         monitor_env = {SUPER_CLIENT_ENV: "TRUE"} if env.get(DISCOVERY_ENV) else {}
-        self.children.append(Child("dcc_monitor", [py, "-m", "dcc_ros.monitor_node", "--ros-args", "--params-file",
-                                                   str(files["dcc_monitor"])], logs / "monitor.log",
-                                   extra_env=monitor_env))
-        if self.args.fake_robots:
+        if not self.args.no_sim:
+            self.children.append(Child("dcc_monitor", [py, "-m", "dcc_ros.monitor_node", "--ros-args",
+                                                       "--params-file", str(files["dcc_monitor"])],
+                                       logs / "monitor.log", extra_env=monitor_env))
+        if self.args.fake_robots and not self.args.no_sim:
             self.children.append(Child("dcc_fake_robots", [py, "-m", "dcc_ros.fake_robots", "--ros-args",
                                                            "--params-file", str(files["dcc_fake_robots"])],
                                        logs / "fake_robots.log"))
-        zygote = self.make_zygote(env) if self.args.spawn == "fork" else None
+        here = agents_here(self.args.agents_here, n)
+        zygote = self.make_zygote(env) if self.args.spawn == "fork" and here else None
         k = max(1, self.args.agents_per_process)
-        for first in range(0, n, k):
-            ids = list(range(first, min(n, first + k)))
+        for first in range(0, len(here), k):
+            ids = here[first:first + k]
             name = f"dcc_agents_{ids[0]}" if len(ids) > 1 else f"dcc_agent_{ids[0]}"
             argv = [py, "-m", "dcc_ros.agent_node", "--ros-args", "-r", f"__node:=dcc_agent_host_{ids[0]}",
                     "--params-file", str(files["agents"]), "-p", f"agent_ids:={','.join(map(str, ids))}"]
             self.children.append(Child(name, argv, logs / f"{name}.log", agent_ids=ids, zygote=zygote))
-        self.children.append(Child("dcc_sim", [py, "-m", "dcc_ros.sim_node", "--ros-args", "--params-file",
-                                               str(files["dcc_sim"])], logs / "sim.log"))
+        if not self.args.no_sim:
+            self.sim_child = Child("dcc_sim", [py, "-m", "dcc_ros.sim_node", "--ros-args", "--params-file",
+                                               str(files["dcc_sim"])], logs / "sim.log")
+            self.children.append(self.sim_child)
         # The others first: they start while the zygote (if any) is still loading the policy.
         for child in sorted(self.children, key=lambda c: bool(c.agent_ids)):
             child.start(env)
@@ -401,10 +440,6 @@ class Launcher:
         multiprocessing.forkserver.ensure_running()  # it loads the policy while the other children start
         return ctx
 
-    @property
-    def sim(self) -> Child:
-        return self.children[-1]
-
     def watch(self, env: dict[str, str]) -> None:
         """Follow the episode status until the simulator ends; report failed children."""
         import rclpy
@@ -423,6 +458,10 @@ class Launcher:
         def on_status(msg: EpisodeStatus) -> None:
             if msg.state != EpisodeStatus.STARTING:
                 self.episode_started = True
+            if msg.state in (EpisodeStatus.SUCCEEDED, EpisodeStatus.TIMED_OUT):
+                self.ended_episodes.add(msg.episode_id)
+            elif msg.state == EpisodeStatus.ABORTED:
+                self.sim_aborted = True
             if self.args.quiet or msg.step == last["step"] or msg.state == EpisodeStatus.STARTING:
                 return
             last["step"] = msg.step
@@ -440,15 +479,23 @@ class Launcher:
                     self.failure = (f"the discovery server failed (exit {self.discovery_server.proc.returncode}): "
                                     f"{self.discovery_server.last_line()}")
                     return
-                if not self.sim.alive():
+                sim = self.sim_child
+                if sim is None:  # the simulator runs elsewhere: its status says when the run ends
+                    if self.sim_aborted:
+                        self.failure = "the simulator (on another host) gave up: the episode never started"
+                        break
+                    if len(self.ended_episodes) >= self.args.episodes:
+                        break
+                elif not sim.alive():
                     report = read_start_failure(self.out)
                     if report is not None:
                         self.failure = start_failure_text(report)
-                    elif self.sim.proc is not None and self.sim.proc.returncode != 0:
-                        self.failure = (f"child dcc_sim failed (exit {self.sim.proc.returncode}): "
-                                        f"{self.sim.last_line()}")
+                    elif sim.proc is not None and sim.proc.returncode != 0:
+                        self.failure = f"child dcc_sim failed (exit {sim.proc.returncode}): {sim.last_line()}"
                     break
-                for child in self.children[:-1]:
+                for child in self.children:
+                    if child is sim:
+                        continue
                     if child.alive() or child.proc is None:
                         continue
                     code = child.proc.returncode
@@ -534,6 +581,7 @@ def run(args: argparse.Namespace) -> int:
         old_log.unlink()
     try:
         n = instance_size(args, out)
+        agents_here(args.agents_here, n)  # checked here: a bad list stops the run before anything starts
     except (ValueError, FileNotFoundError) as err:
         print(f"dcc-swarm: {err}", file=sys.stderr)
         return 2
@@ -571,13 +619,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         launcher.watch(env)
     finally:
-        if not launcher.interrupted and not launcher.failure:
+        if not launcher.interrupted and not launcher.failure and not args.no_sim:
             wait_for_monitor(out, timeout_s=90.0)
         launcher.stop_all()
         shutil.rmtree(out / "weights", ignore_errors=True)  # the shared weights file (a copy of the policy's)
     summary = summarize(out, launcher.started)
     summary["discovery"] = discovery
-    if not launcher.failure and not launcher.interrupted and not summary["episodes"]:
+    if not launcher.failure and not launcher.interrupted and not summary["episodes"] and not args.no_sim:
         launcher.failure = "the simulator ended without running an episode (see " + str(out / "logs" / "sim.log") + ")"
     if (report := read_start_failure(out)) is not None:
         summary["start_failure"] = report
