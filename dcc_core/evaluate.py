@@ -42,12 +42,12 @@ import numpy as np
 
 from dcc_core import expert, testsets
 from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
+from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, default_max_steps
 
 BUILTIN_POLICIES = ("expert", "follow")
-COMM_MODES = ("dcc", "rr-n2", "none")  # = dcc_core.model.COMM_MODES; not imported, it would pull in torch
 FORMS = ("batched", "per-agent")
 NO_REQUESTS = np.zeros((0, 2), dtype=np.int64)
 

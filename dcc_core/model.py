@@ -20,15 +20,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcc_core.grid import FOV_RADIUS, FOV_SIZE, NUM_ACTIONS, OBS_CHANNELS
+from dcc_core.protocol import COMM_MODES, HIDDEN_SIZE, RR_NUM_NEIGHBOURS
 
-HIDDEN_SIZE = 256
 NUM_HEADS = 4
 HEAD_DIM = 32
 POS_EMBED_DIM = 16
 NUM_OFFSETS = FOV_SIZE * FOV_SIZE
-RR_NUM_NEIGHBOURS = 2
 NUM_PARAMETERS = 1_976_646
-COMM_MODES = ("dcc", "rr-n2", "none")
 
 
 def offset_index(offsets: Tensor, fov_radius: int) -> Tensor:

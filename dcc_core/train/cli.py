@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dcc_core.protocol import COMM_MODES
 from dcc_core.train.config import flag_name
 
 ALGORITHMS = ("imitation", "finetune", "apex")
@@ -99,13 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="TorchScript policy file from a training checkpoint")
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path)
-    p.add_argument("--comm-mode", default="dcc", choices=("dcc", "rr-n2", "none"))
+    p.add_argument("--comm-mode", default="dcc", choices=COMM_MODES)
     p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
     p = sub.add_parser("quick-eval", help="batched check of a checkpoint on test sets (dcc-eval is the reference)")
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--test-set", type=Path, nargs="+", required=True)
     p.add_argument("--cases", type=int, default=None, help="first N cases of each set")
-    p.add_argument("--comm-mode", default="dcc", choices=("dcc", "rr-n2", "none"))
+    p.add_argument("--comm-mode", default="dcc", choices=COMM_MODES)
     p.add_argument("--num-threads", type=int, default=2)
     p.add_argument("--weights", default="model", choices=("model", "ema"), help="trained or averaged weights")
     p = sub.add_parser("compact", help="small resumable checkpoint (model, curriculum, counters, config)")

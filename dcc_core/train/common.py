@@ -21,6 +21,7 @@ from dcc_core.expert import PIBTLabeler
 from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
 from dcc_core.instances import Curriculum, CurriculumConfig, Setting, random_instance
 from dcc_core.model import DCCNet
+from dcc_core.protocol import HIDDEN_SIZE
 from dcc_core.teacher import PlanningTeacher, TeacherConfig
 from dcc_core.train.replay import Chunk, EpisodeRecorder, SequenceBatch, last_action_onehot
 from dcc_core.world import MAPFWorld
@@ -239,7 +240,7 @@ class Collector:
         elif self.config.label_with_expert:
             labeler = PIBTLabeler(grid, goals, dist=world.goal_distances, seed=int(self.rng.integers(2**31)),
                                   stall_steps=self.config.stall_steps)
-        return _EnvSlot(world, setting, torch.zeros(world.num_agents, 256),
+        return _EnvSlot(world, setting, torch.zeros(world.num_agents, HIDDEN_SIZE),
                         EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler,
                         hard_start=hard_start, large_team=large_team)
 

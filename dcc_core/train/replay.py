@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
+from dcc_core.protocol import HIDDEN_SIZE
 
 OBS_BITS = int(np.prod(OBS_SHAPE))
 OBS_BYTES = (OBS_BITS + 7) // 8
@@ -217,7 +218,7 @@ class PrioritizedSequenceReplay:
     """Fixed-size chunk storage with per-step priorities; the oldest chunk is overwritten first."""
 
     def __init__(self, capacity: int, chunk_len: int, burn_in: int, n_step: int, max_agents: int,
-                 hidden_size: int = 256, alpha: float = 0.6, beta: float = 0.4, priority_eps: float = 1e-6,
+                 hidden_size: int = HIDDEN_SIZE, alpha: float = 0.6, beta: float = 0.4, priority_eps: float = 1e-6,
                  seed: int = 0) -> None:
         if capacity < chunk_len:
             raise ValueError(f"replay capacity {capacity} is smaller than one chunk ({chunk_len} steps)")

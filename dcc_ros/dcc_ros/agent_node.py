@@ -33,6 +33,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
+from dcc_core.protocol import COMM_MODES
 
 from .common import (
     COMMANDED_TOPIC,
@@ -118,8 +119,8 @@ class AgentNode(Node):
             raise ValueError(f"agent id {agent_id} out of range for num_agents={self.num_agents}")
         self.policy = policy
         self.comm_mode = config.comm_mode or str(policy.comm_mode)
-        if self.comm_mode not in ("dcc", "rr-n2", "none"):
-            raise ValueError(f"unknown comm_mode {self.comm_mode!r} (dcc, rr-n2 or none)")
+        if self.comm_mode not in COMM_MODES:
+            raise ValueError(f"unknown comm_mode {self.comm_mode!r} ({', '.join(COMM_MODES)})")
         self.request_timeout = config.request_timeout_s
         self.reply_timeout = config.reply_timeout_s
         self.best_effort = config.best_effort
@@ -209,7 +210,8 @@ class AgentNode(Node):
                 return
         self.ready_timer.cancel()
         self.ready_pub.publish(Bool(data=True))
-        self.get_logger().info("endpoints matched")  # its time stamp: one phase of the swarm's start
+        # Its time stamp marks one phase of the swarm's start.
+        self.get_logger().info(f"endpoints matched ({time.process_time():.2f} s of CPU so far)")
 
     # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
     def on_observation(self, msg: Observation) -> None:
@@ -528,7 +530,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dcc_agent: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    host.get_logger().info(f"agents {ids} ready ({nodes[0].comm_mode}, policy {policy_path})")
+    host.get_logger().info(f"agents {ids} ready ({nodes[0].comm_mode}, policy {policy_path}; "
+                           f"{time.process_time():.2f} s of CPU so far)")
     try:
         spin_while(executor, period_s=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):

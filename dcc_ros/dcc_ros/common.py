@@ -24,8 +24,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from dcc_core.grid import FOV_RADIUS, OBS_SHAPE
+from dcc_core.protocol import HIDDEN_SIZE
 
-MESSAGE_SIZE = 256
+MESSAGE_SIZE = HIDDEN_SIZE  # a message is one hidden-state vector
 FOV_LEN = int(np.prod(OBS_SHAPE))
 
 # --- topics -------------------------------------------------------------------------------------
