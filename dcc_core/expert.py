@@ -79,14 +79,14 @@ class _Instance:
         self.num_cells = m0 * m1
         self.num_free = int((grid == 0).sum())
         free = np.pad(grid == 0, 1, constant_values=False)
-        neighbors: list[list[int]] = [[] for _ in range(self.num_cells)]
+        neighbours: list[list[int]] = [[] for _ in range(self.num_cells)]
         xs, ys = np.nonzero(grid == 0)
         # Free neighbours in action order (up, down, left, right); the stay move goes last.
         ok = np.stack([free[xs + 1 + dx, ys + 1 + dy] for dx, dy in ACTIONS[:STAY]], axis=1)
         step = [int(dx * m1 + dy) for dx, dy in ACTIONS[:STAY]]
         for v, row in zip((xs * m1 + ys).tolist(), ok.tolist(), strict=True):
-            neighbors[v] = [v + s for s, good in zip(step, row, strict=True) if good] + [v]
-        self.neighbors = neighbors
+            neighbours[v] = [v + s for s, good in zip(step, row, strict=True) if good] + [v]
+        self.neighbours = neighbours
         self.goals: list[int] = (goals[:, 0] * m1 + goals[:, 1]).tolist()
         # Python lists: the planners read single entries in tight loops, where numpy scalars are slow.
         self.dist: list[list[int]] = dist.reshape(len(goals), -1).tolist()
@@ -121,12 +121,12 @@ class _PIBT:
     def _is_dead_end_on_goal(self, u: int) -> bool:
         # A cell whose occupant never needs to move: a dead end holding an agent on its own goal.
         k = self.occupied_now[u]
-        return k >= 0 and len(self.inst.neighbors[u]) == 2 and self.inst.goals[k] == u
+        return k >= 0 and len(self.inst.neighbours[u]) == 2 and self.inst.goals[k] == u
 
     def _ways_on(self, at: int, came_from: int) -> tuple[int, int]:
         """(number of cells a pair can use from ``at`` besides ``came_from``, the last such cell)."""
         count, last = 0, -1
-        for u in self.inst.neighbors[at][:-1]:
+        for u in self.inst.neighbours[at][:-1]:
             if u != came_from and not self._is_dead_end_on_goal(u):
                 count += 1
                 last = u
@@ -166,7 +166,7 @@ class _PIBT:
             return j
         if best != v:
             # Clearing: an agent behind us would have to swap with us one step later.
-            for u in self.inst.neighbors[v][:-1]:
+            for u in self.inst.neighbours[v][:-1]:
                 k = occ_now[u]
                 if k >= 0 and best != u and self._swap_required(k, i, v, best) \
                         and self._swap_possible(best, v):
@@ -183,9 +183,9 @@ class _PIBT:
         """Next configuration, or None when the constraints or a top-priority agent cannot be satisfied.
 
         ``prefs[i]``, when given and not None, is agent i's own candidate order (its next cells, best first,
-        each a cell of ``inst.neighbors``); such an agent tries exactly those and gets no swap technique.
+        each a cell of ``inst.neighbours``); such an agent tries exactly those and gets no swap technique.
         Agents without one use PIBT's distance order."""
-        neighbors, dists = self.inst.neighbors, self.inst.dist
+        neighbours, dists = self.inst.neighbours, self.inst.dist
         occ_now, occ_next = self.occupied_now, self.occupied_next
         tie = self.rng.random if self.rng is not None else None
         nxt = [-1] * len(config)
@@ -201,9 +201,9 @@ class _PIBT:
             else:
                 # Closest to goal first; among equals prefer a vacant cell (no one to push), then chance.
                 if tie is None:
-                    cands = sorted(neighbors[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0))
+                    cands = sorted(neighbours[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0))
                 else:
-                    cands = sorted(neighbors[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0) + 0.4 * tie())
+                    cands = sorted(neighbours[v], key=lambda u: d[u] + 0.5 * (occ_now[u] >= 0) + 0.4 * tie())
                 partner = self._swap_partner(i, cands[0], config, nxt) if self.swap else -1
             if partner >= 0:
                 cands.reverse()  # step away from the goal so the partner can follow
@@ -317,7 +317,7 @@ def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: flo
         if depth < n:
             # Lazily branch on the next agent's possible moves (LaCAM's constraint tree).
             i = high.order[depth]
-            moves = list(inst.neighbors[high.config[i]])
+            moves = list(inst.neighbours[high.config[i]])
             rng.shuffle(moves)
             for u in moves:
                 high.tree.append(_LowNode(low.who + (i,), low.where + (u,)))

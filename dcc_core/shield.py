@@ -48,7 +48,7 @@ def _preferences(inst: _Instance, config: list[int], q: np.ndarray, pinned: np.n
         if pinned[i]:
             prefs.append([v])
             continue
-        free = inst.neighbors[v]
+        free = inst.neighbours[v]
         cells = []
         for a in ranked[i]:
             u = v + step[a]

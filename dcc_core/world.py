@@ -4,7 +4,7 @@ Rules (docs/reference.md, "Grid world"): all agents move at once; conflicts are 
 ``resolve_moves`` in the order of the reference implementation; observations are (6, 9, 9) boolean
 windows (other agents, obstacles, four DHC heuristic channels) with off-map cells 0 in every channel.
 
-``resolve_moves`` and ``fov_neighbors`` are pure functions of positions and actions so that a ROS
+``resolve_moves`` and ``fov_neighbours`` are pure functions of positions and actions so that a ROS
 simulator or a real-robot pose source can drive the same rules without a ``MAPFWorld``.
 """
 
@@ -146,7 +146,7 @@ def resolve_moves(
     return new_positions, collided
 
 
-def fov_neighbors(positions: np.ndarray, radius: int = FOV_RADIUS) -> list[tuple[np.ndarray, np.ndarray]]:
+def fov_neighbours(positions: np.ndarray, radius: int = FOV_RADIUS) -> list[tuple[np.ndarray, np.ndarray]]:
     """For each agent i: (ids of j != i with max(|dx|, |dy|) <= radius, ascending; offsets pos_j - pos_i)."""
     positions = np.asarray(positions, dtype=np.int64)
     offsets = positions[None, :, :] - positions[:, None, :]  # offsets[i, j] = pos_j - pos_i
@@ -285,8 +285,8 @@ class MAPFWorld:
         last_onehot[acted, self.last_actions[acted]] = 1.0
         return obs, last_onehot
 
-    def fov_neighbors(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        return fov_neighbors(self.positions)
+    def fov_neighbours(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return fov_neighbours(self.positions)
 
     def step(self, actions: np.ndarray) -> StepResult:
         if self.done:

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from dcc_core.grid import ACTIONS, STAY
 from dcc_core.instances import random_instance
-from dcc_core.world import MAPFWorld, Rewards, fov_neighbors, resolve_moves
+from dcc_core.world import MAPFWorld, Rewards, fov_neighbours, resolve_moves
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 REWARDS = Rewards()
@@ -387,11 +387,11 @@ def test_determinism_under_a_seed(seed: int) -> None:
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 30))
-def test_fov_neighbors_match_brute_force(seed: int, n: int) -> None:
+def test_fov_neighbours_match_brute_force(seed: int, n: int) -> None:
     rng = np.random.default_rng(seed)
     cells = rng.choice(15 * 15, size=n, replace=False)
     positions = np.stack(np.divmod(cells, 15), axis=1)
-    result = fov_neighbors(positions)
+    result = fov_neighbours(positions)
     assert len(result) == n
     for i, (ids, offsets) in enumerate(result):
         expected = [j for j in range(n) if j != i and max(abs(positions[j] - positions[i])) <= 4]
@@ -401,10 +401,10 @@ def test_fov_neighbors_match_brute_force(seed: int, n: int) -> None:
             assert i in result[j][0]
 
 
-def test_world_fov_neighbors_uses_current_positions() -> None:
+def test_world_fov_neighbours_uses_current_positions() -> None:
     world = MAPFWorld(open_grid(12), [[0, 0], [4, 4], [9, 8]], [[1, 1], [5, 5], [10, 10]])
-    ids = [ids.tolist() for ids, _ in world.fov_neighbors()]
+    ids = [ids.tolist() for ids, _ in world.fov_neighbours()]
     assert ids == [[1], [0], []]
     world.step([STAY, DOWN, STAY])
-    ids = [ids.tolist() for ids, _ in world.fov_neighbors()]
+    ids = [ids.tolist() for ids, _ in world.fov_neighbours()]
     assert ids == [[], [2], [1]]

@@ -27,7 +27,7 @@ from std_msgs.msg import Bool
 from dcc_core.grid import NUM_ACTIONS, STAY
 from dcc_core.shield import DEFAULT_STALL_STEPS, ShieldConfig
 from dcc_core.trace import TraceWriter
-from dcc_core.world import MAPFWorld, fov_neighbors
+from dcc_core.world import MAPFWorld, fov_neighbours
 
 from .common import (
     COMMANDED_TOPIC,
@@ -237,7 +237,7 @@ class SimNode(Node):
         self.arrival_timer.cancel()
         w = self.world
         obs, _ = w.observe()
-        neighbours = fov_neighbors(w.positions)
+        neighbours = fov_neighbours(w.positions)
         self.actions = {}
         self.step_started = time.monotonic()
         for i in range(self.n):
