@@ -147,8 +147,8 @@ class DCCNet(nn.Module):
         """obs (N,6,9,9) -> (N,256): ``obs_encoder``, with its last conv computed as what it is here.
 
         The last conv sees a 3x3 input with a 3x3 kernel and no padding, i.e. it is a Linear(1728 -> 256)
-        on the flattened input; oneDNN's conv is ~3x slower on it than the GEMM (and pathologically slow
-        for batches of 2-9, the per-agent case), so we run the same weights as a linear map.
+        on the flattened input; oneDNN's conv is slower on it than the GEMM (and pathologically slow for
+        batches of 2-9, the per-agent case), so we run the same weights as a linear map.
         """
         x = self.obs_encoder[1](self.obs_encoder[0](obs))
         x = self.obs_encoder[3](self.obs_encoder[2](x))
