@@ -73,8 +73,8 @@ if ! stamp_ok requirements "$req_hash"; then
 fi
 
 # --- dcc_msgs -------------------------------------------------------------------------------------
-# The PyPI wheels' exported CMake targets name include directories of the machine they were built on;
-# point them at this interpreter's (the notes in ../shared record why).
+# The PyPI wheels' exported CMake targets name include directories of the machine they were built on
+# (/opt/python/cp311-...); CMake's generate step fails on them, so point them at this interpreter's.
 fix_wheel_cmake_paths() {
   local py_inc np_inc
   py_inc="$("$VPY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
