@@ -157,6 +157,7 @@ def main() -> int:
     ap.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16, 32, 64])
     ap.add_argument("--modes", nargs="+", default=["dcc", "rr-n2"])
     ap.add_argument("--max-steps", type=int, default=64)
+    ap.add_argument("--map-size", type=int, default=40, choices=[40, 80], help="the test set's map side")
     ap.add_argument("--agents-per-process", type=int, default=1)
     ap.add_argument("--executors", nargs="+", default=["events"], choices=["events", "single"],
                     help="rclpy executors to compare (dcc-swarm --executor)")
@@ -182,7 +183,7 @@ def main() -> int:
     env = dict(os.environ, ROS_DOMAIN_ID=os.environ.get("ROS_DOMAIN_ID", "42"))
     rows = []
     for n in args.agents:
-        test_set = ROOT / "data" / "testsets" / f"40length_{n}agents_0.3density.pth.gz"
+        test_set = ROOT / "data" / "testsets" / f"{args.map_size}length_{n}agents_0.3density.pth.gz"
         for mode in args.modes:
             baseline = in_process_ms_per_step(args.policy, test_set, mode, args.max_steps)
             for executor, shared, qos, discovery, spawn in itertools.product(

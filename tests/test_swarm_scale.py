@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -83,6 +84,23 @@ def test_bag_is_mcap_by_default_and_sqlite3_on_request_with_the_same_messages(
 
 # --- one swarm across hosts: network namespaces joined by a bridge --------------------------------------------
 SUBNET = "10.200.0"  # addresses only inside the namespaces this test makes
+WHITELIST_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>dcc_udp</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>{address}</address></interfaceWhiteList>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="dcc_udp_participant" is_default_profile="true">
+    <rtps>
+      <userTransports><transport_id>dcc_udp</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
 
 
 def ip(*args: str) -> subprocess.CompletedProcess:
@@ -125,21 +143,20 @@ def hosts() -> Iterator[dict[str, str]]:
 def test_one_swarm_across_three_hosts_equals_the_in_process_rollout(lively_policy: Path, four_agents: Path,
                                                                     ros_env: dict[str, str], hosts: dict[str, str],
                                                                     tmp_path: Path) -> None:
-    from dcc_ros.swarm import discovery_server_binary
-
     server = f"{SUBNET}.1:11811"
-    env = dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", DCC_SWARM_KEY="5a" * 16,
-               FASTRTPS_DEFAULT_PROFILES_FILE=str(ROOT / "dcc_ros" / "config" / "fastdds_udp_only.xml"))
+    env = dict(ros_env, ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", DCC_SWARM_KEY="5a" * 16)
     netns = ["ip", "netns", "exec"]
-    procs = {"server": subprocess.Popen([*netns, hosts["sim"], discovery_server_binary(), "-i", "0", "-l",
-                                         f"{SUBNET}.1", "-p", "11811"], env=env, stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.STDOUT)}
-    parts = {"sim": ("--agents-here", "none"), "a": ("--agents-here", "0,2", "--no-sim"),
+    procs: dict[str, subprocess.Popen] = {}
+    parts = {"sim": ("--agents-here", "none", "--serve-discovery"), "a": ("--agents-here", "0,2", "--no-sim"),
              "b": ("--agents-here", "1,3", "--no-sim")}
     try:
-        for host, extra in parts.items():
+        for k, (host, extra) in enumerate(parts.items(), start=1):
+            # Each host: UDP only, on its own swarm interface only (the README's multi-host profile).
+            profile = tmp_path / f"fastdds_{host}.xml"
+            profile.write_text(WHITELIST_PROFILE.format(address=f"{SUBNET}.{k}"))
             procs[host] = subprocess.Popen([*netns, hosts[host], *swarm_command(
-                lively_policy, four_agents, tmp_path / host, "--discovery-server", server, *extra)], env=env,
+                lively_policy, four_agents, tmp_path / host, "--discovery-server", server, *extra)],
+                env=dict(env, FASTRTPS_DEFAULT_PROFILES_FILE=str(profile)),
                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         outputs = {host: procs[host].communicate(timeout=300)[0] for host in parts}
     finally:
@@ -159,3 +176,71 @@ def test_one_swarm_across_three_hosts_equals_the_in_process_rollout(lively_polic
     summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert summary["discovery"] == "server" and summary["timeouts"] == 0
     assert summary["requests"] == sum(len(r["requests"]) for r in swarm)
+
+
+# --- faults at scale: 64 agent processes (minutes and GBs: only with DCC_SCALE_TESTS=1) -------------------------
+scale = pytest.mark.skipif(os.environ.get("DCC_SCALE_TESTS") != "1",
+                           reason="64-process runs take minutes of a 2-core machine; set DCC_SCALE_TESTS=1")
+DEADLINE_S = 10.0  # the simulator's step deadline at this scale (dcc-swarm's default)
+
+
+@pytest.fixture(scope="module")
+def sixty_four_agents(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_test_set(tmp_path_factory.mktemp("scale"), 40, 64, 21)
+
+
+def start_killing(policy: Path, test_set: Path, out: Path, env: dict[str, str], *extra: str) -> subprocess.Popen:
+    """A 64-process swarm whose agent 3 is SIGKILLed at step 6."""
+    from .test_faults import agent_process, wait_for_steps
+
+    proc = subprocess.Popen(swarm_command(policy, test_set, out, "--step-deadline", str(DEADLINE_S), *extra),
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait_for_steps(out / "trace.jsonl", 6, timeout=600)
+    agent_process(proc, 3).send_signal(signal.SIGKILL)
+    return proc
+
+
+def no_wait_past_the_bound(out: Path) -> None:
+    record = json.loads((out / "sim_results.jsonl").read_text().splitlines()[0])
+    later = record["step_time_ms"][1:]  # step 0 has a longer deadline (fresh endpoints)
+    assert max(later) <= 1.25 * DEADLINE_S * 1e3, f"a step took {max(later):.0f} ms"
+
+
+@scale
+def test_sigkilled_agent_at_64_processes_is_lost_and_the_episode_completes(
+        lively_policy: Path, sixty_four_agents: Path, ros_env: dict[str, str], tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    proc = start_killing(lively_policy, sixty_four_agents, out, ros_env, "--max-steps", "16")
+    output, _ = proc.communicate(timeout=900)
+    assert proc.returncode == 0, output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 16 or summary["success"]
+    assert [lost["agent"] for lost in summary["lost_agents"]] == [3] and not summary["rejoined_agents"]
+    trace = read_trace(out / "trace.jsonl")
+    assert len(trace) == summary["steps"]
+    assert all(rec["actions"][3] == 4 for rec in trace[summary["lost_agents"][0]["step"]:])
+    no_wait_past_the_bound(out)
+
+
+@scale
+def test_killed_agent_at_64_processes_is_respawned_and_rejoins(
+        lively_policy: Path, sixty_four_agents: Path, ros_env: dict[str, str], tmp_path: Path) -> None:
+    import time
+
+    from .test_faults import wait_for_steps
+
+    out = tmp_path / "o"
+    proc = start_killing(lively_policy, sixty_four_agents, out, ros_env, "--max-steps", "100000", "--respawn")
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and "agent 3 is back" not in (out / "logs" / "sim.log").read_text():
+        time.sleep(0.5)
+    wait_for_steps(out / "trace.jsonl", sum(1 for _ in (out / "trace.jsonl").open()) + 3, timeout=300)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 130, output
+    assert "respawning dcc_agent_3" in output
+    summary = json.loads((out / "summary.json").read_text())
+    lost = [e for e in summary["lost_agents"] if e["agent"] == 3]
+    back = [e for e in summary["rejoined_agents"] if e["agent"] == 3]
+    assert lost and back and back[0]["step"] > lost[0]["step"]
+    no_wait_past_the_bound(out)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import sys
 import time
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 import rclpy
@@ -66,6 +67,14 @@ from .common import (
 EMPTY = np.zeros(0, dtype=np.float32)
 
 
+class Phase(Enum):
+    """Where an agent's step stands: the protocol's two message rounds, then its action."""
+
+    REQUESTS = "requests"  # proposed and sent round 1; hearing a request or decline from every neighbour
+    REPLIES = "replies"  # answered and sent round 2; waiting for the replies of the neighbours it requested
+    DONE = "done"  # decided and published the action; later messages of this step are stale
+
+
 @dataclass
 class StepWork:
     """What one agent holds while it works on one step."""
@@ -78,9 +87,9 @@ class StepWork:
     heard: set[int] = field(default_factory=set)
     requests: dict[int, np.ndarray] = field(default_factory=dict)  # requester -> e_j
     replies: dict[int, np.ndarray] = field(default_factory=dict)  # replier -> e1_j
-    e1: torch.Tensor | None = None
+    phase: Phase = Phase.REQUESTS
+    e1: torch.Tensor | None = None  # the answer that ended the request round
     timed_out: set[int] = field(default_factory=set)
-    done: bool = False
 
 
 @dataclass
@@ -290,7 +299,7 @@ class AgentNode(Node):
             else:
                 self.drops.drop(f"{kind}-too-early", f"episode {msg.episode_id} step {msg.step}")
             return None
-        if work is None or msg.step != work.obs.step or work.done:
+        if work is None or msg.step != work.obs.step or work.phase is Phase.DONE:
             self.drops.drop(f"{kind}-stale", f"episode {msg.episode_id} step {msg.step}")
             return None
         if msg.sender_id not in work.neighbours:
@@ -316,7 +325,7 @@ class AgentNode(Node):
         if msg.sender_id in work.heard:
             self.drops.drop("request-duplicate", f"sender {msg.sender_id}")
             return
-        if work.e1 is not None:
+        if work.phase is not Phase.REQUESTS:
             self.drops.drop("request-late", f"sender {msg.sender_id} after the bounded wait")
             return
         if msg.requested:
@@ -360,31 +369,45 @@ class AgentNode(Node):
         return torch.from_numpy(np.stack([vectors[j] for j in senders]))
 
     def _advance(self, timed_out: bool = False) -> None:
+        """Take the current step through as many phases as what has arrived allows; ``timed_out``: the
+        current phase's bounded wait has ended."""
         work = self.work
-        if work is None or work.done:
+        if work is None:
             return
-        if work.e1 is None:
-            missing = set(work.neighbours) - work.heard - self.lost_peers
-            if missing and not timed_out:
+        if work.phase is Phase.REQUESTS:
+            if not self._end_request_round(work, timed_out):
                 return
-            work.timed_out |= missing | (set(work.neighbours) - work.heard)
-            requesters = sorted(work.requests)  # ascending id, as the in-process rollout orders them
-            work.e1 = self.policy.answer(work.e, self._stack(work.requests, requesters),
-                                         self._offsets_to(work, requesters))
-            if requesters:
-                stamp = self.get_clock().now().to_msg()
-                e1_vec = float_array(work.e1.numpy())
-                for j in requesters:
-                    box = self._outbox(self.reply_out, Reply, reply_topic, j)
-                    rep = box.message
-                    rep.header.stamp = stamp
-                    rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
-                    rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
-                    rep.message = e1_vec
-                    sign(self.key, "reply", rep)
-                    box.publisher.publish(rep)
-            self.wait_deadline = time.monotonic() + self.reply_timeout
-            timed_out = False
+            timed_out = False  # the reply round's own wait starts now
+        if work.phase is Phase.REPLIES:
+            self._end_reply_round(work, timed_out)
+
+    def _end_request_round(self, work: StepWork, timed_out: bool) -> bool:
+        """Once every neighbour is heard (or the wait has ended): answer, reply to the requesters."""
+        missing = set(work.neighbours) - work.heard - self.lost_peers
+        if missing and not timed_out:
+            return False
+        work.timed_out |= missing | (set(work.neighbours) - work.heard)
+        requesters = sorted(work.requests)  # ascending id, as the in-process rollout orders them
+        work.e1 = self.policy.answer(work.e, self._stack(work.requests, requesters),
+                                     self._offsets_to(work, requesters))
+        if requesters:
+            stamp = self.get_clock().now().to_msg()
+            e1_vec = float_array(work.e1.numpy())
+            for j in requesters:
+                box = self._outbox(self.reply_out, Reply, reply_topic, j)
+                rep = box.message
+                rep.header.stamp = stamp
+                rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
+                rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
+                rep.message = e1_vec
+                sign(self.key, "reply", rep)
+                box.publisher.publish(rep)
+        self.wait_deadline = time.monotonic() + self.reply_timeout
+        work.phase = Phase.REPLIES
+        return True
+
+    def _end_reply_round(self, work: StepWork, timed_out: bool) -> None:
+        """Once every requested neighbour has replied (or the wait has ended): decide, publish the action."""
         missing = [j for j in work.scope if j not in work.replies and j not in work.timed_out
                    and j not in self.lost_peers]
         if missing and not timed_out:
@@ -394,7 +417,7 @@ class AgentNode(Node):
         action, q, hidden_next = self.policy.decide(work.e1, self._stack(work.replies, repliers),
                                                     self._offsets_to(work, repliers))
         self.wait_deadline = None
-        work.done = True
+        work.phase = Phase.DONE
         self.hidden = hidden_next
         self.last_done_step = work.obs.step
         out = self.action_msg
@@ -422,7 +445,7 @@ class AgentNode(Node):
     def on_wait_timeout(self) -> None:
         """The watchdog: end the current bounded wait once its deadline has passed."""
         if (self.wait_deadline is not None and time.monotonic() >= self.wait_deadline
-                and self.work is not None and not self.work.done):
+                and self.work is not None and self.work.phase is not Phase.DONE):
             self.wait_deadline = None
             self._advance(timed_out=True)
 

@@ -177,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--discovery-server", metavar="HOST:PORT", default="",
                     help="with --discovery server: use this running discovery server (other hosts' swarm members "
                          "use it too) instead of starting one on 127.0.0.1")
+    ap.add_argument("--serve-discovery", action="store_true",
+                    help="start the discovery server of --discovery-server here, listening on its HOST:PORT")
     ap.add_argument("--agents-here", default="all", metavar="IDS",
                     help="which agents this launcher runs: all, none, or ids like 0-3,8 (a swarm across hosts runs "
                          "the rest on other hosts, each with its own dcc-swarm --no-sim)")
@@ -353,7 +355,10 @@ def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, 
         host, sep, port = args.discovery_server.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise ValueError(f"--discovery-server must be HOST:PORT, got {args.discovery_server!r}")
-        return "server", args.discovery_server, None
+        served = [discovery_server_binary(), "-i", "0", "-l", host, "-p", port] if args.serve_discovery else None
+        return "server", args.discovery_server, served
+    if args.serve_discovery:
+        raise ValueError("--serve-discovery needs --discovery-server HOST:PORT (the address to listen on)")
     port = free_udp_port()
     return "server", f"127.0.0.1:{port}", [discovery_server_binary(), "-i", "0", "-l", "127.0.0.1", "-p", str(port)]
 

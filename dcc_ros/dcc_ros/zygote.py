@@ -49,9 +49,24 @@ def _preload_from_env() -> None:
             policy.share_weights(cfg["shared_weights_dir"])
         warm_up(policy, cfg.get("comm_mode") or str(policy.comm_mode))
         _preloaded[(os.path.realpath(cfg["policy"]), cfg.get("shared_weights_dir", ""))] = policy
+        _load_type_supports()
     except Exception as err:  # noqa: BLE001 - the child loads the policy itself and reports the error
         preload_error = f"{type(err).__name__}: {err}"
     gc.freeze()  # everything allocated so far stays out of the children's collections
+
+
+def _load_type_supports() -> None:
+    """Load the C type support of every message an agent uses (a shared library each), once for all children."""
+    from dcc_msgs.msg import Action, Observation, Reply, Request
+    from geometry_msgs.msg import PoseArray, PoseStamped
+    from rcl_interfaces.msg import Log, ParameterEvent
+    from rclpy.type_support import check_for_type_support
+    from std_msgs.msg import Bool
+    from visualization_msgs.msg import MarkerArray
+
+    for msg_type in (Action, Observation, Reply, Request, PoseArray, PoseStamped, Log, ParameterEvent, Bool,
+                     MarkerArray):
+        check_for_type_support(msg_type)
 
 
 def preloaded_policy(path: str, shared_weights_dir: str) -> object | None:
