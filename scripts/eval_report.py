@@ -54,6 +54,11 @@ def load_expert(path: Path) -> dict[str, dict[int, tuple[float, float, int]]]:
     return rows
 
 
+def _cases(counts: list[int]) -> str:
+    """"200 cases", or one count per agent column where they differ ("200/200/60/12 cases")."""
+    return f"{counts[0] if len(set(counts)) == 1 else '/'.join(map(str, counts))} cases"
+
+
 def _row(label: str, agents: list[int], values: dict[int, float], fmt: str) -> str:
     cells = [format(values[n], fmt) if n in values else "-" for n in agents]
     return f"| {label} | " + " | ".join(cells) + " |"
@@ -65,8 +70,7 @@ def table(size: int, modes: dict[str, dict[int, dict]], expert: dict[str, dict[i
     lines = [f"{size}x{size}, density 0.3, step limit {'/'.join(map(str, limits))}", "",
              "| agents | " + " | ".join(map(str, agents)) + " |", "|---|" + "---|" * len(agents)]
     for mode, runs in modes.items():
-        cases = "/".join(str(runs[n]["cases"]) for n in sorted(runs))
-        label = f"policy, {mode} ({cases} cases)"
+        label = f"policy, {mode} ({_cases([runs[n]['cases'] for n in sorted(runs)])})"
         for key, name, fmt in (("success_rate", "success", ".3f"), ("avg_steps", "avg steps", ".2f"),
                                ("avg_requests", "avg requests", ".1f")):
             lines.append(_row(f"{label}: {name}", agents, {n: r[key] for n, r in runs.items()}, fmt))
@@ -74,7 +78,7 @@ def table(size: int, modes: dict[str, dict[int, dict]], expert: dict[str, dict[i
         lines.append(_row("paper DCC: avg steps", agents, PAPER_DCC_STEPS[size], ".2f"))
         lines.append(_row("paper DCC: avg requests", agents, PAPER_DCC_REQUESTS[size], ".2f"))
     for method, runs in expert.items():
-        label = f"{METHOD_LABELS.get(method, method)} ({'/'.join(str(runs[n][2]) for n in sorted(runs))} cases)"
+        label = f"{METHOD_LABELS.get(method, method)} ({_cases([runs[n][2] for n in sorted(runs)])})"
         lines.append(_row(f"{label}: success", agents, {n: v[0] / 100 for n, v in runs.items()}, ".3f"))
         lines.append(_row(f"{label}: avg steps", agents, {n: v[1] for n, v in runs.items()}, ".2f"))
     return "\n".join(lines) + "\n"
