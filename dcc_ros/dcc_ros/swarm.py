@@ -37,10 +37,11 @@ import yaml
 from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS
 from dcc_ros.common import EXECUTORS, SWARM_KEY_ENV
+from dcc_ros.progress import PROGRESS_MODES, EpisodeProgress
 
 PR_SET_PDEATHSIG = 1
-# Above this many agent processes `--discovery auto` starts a discovery server (measured in the README: at 16
-# processes both modes match in about the same time, at 64 simple discovery takes minutes or never completes).
+# Above this many agent processes `--discovery auto` starts a discovery server (README: at 4 processes both modes
+# matched as fast, the start being process start; at 64 simple discovery's traffic made the start 2.2x longer).
 SERVER_ABOVE = 16
 DISCOVERY_ENV = "ROS_DISCOVERY_SERVER"
 SUPER_CLIENT_ENV = "ROS_SUPER_CLIENT"
@@ -143,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-steps", type=int, default=0, help="0: the paper's limit for the map size")
     ap.add_argument("--step-deadline", type=float, default=10.0, help="simulator's per-step deadline (s)")
     ap.add_argument("--wait-timeout", type=float, default=2.0, help="agents' bounded wait per round (s)")
-    ap.add_argument("--start-timeout", type=float, default=180.0, help="give up if peers are not matched (s)")
+    ap.add_argument("--start-timeout", type=float, default=None,
+                    help="give up if peers are not matched (s; default: the simulator's start_timeout_s)")
     ap.add_argument("--lost-after", type=int, default=2, help="missed steps before an agent is declared lost")
     ap.add_argument("--inject-drop-rate", type=float, default=0.0,
                     help="fault injection: each agent drops this fraction of incoming requests and replies")
@@ -188,7 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--spawn", choices=["fork", "exec"], default="fork",
                     help="fork: agent processes are forked from one parent that loaded torch and the policy once "
                          "(fast start, pages shared); exec: each agent process starts its own interpreter")
-    ap.add_argument("--quiet", action="store_true", help="no per-step line")
+    ap.add_argument("--quiet", action="store_true", help="no per-step line (as --progress none)")
+    ap.add_argument("--progress", choices=PROGRESS_MODES, default="auto",
+                    help="per-step display: one live line (bar), a line per step (lines); auto: bar on a terminal")
     ap.add_argument("--out", required=True, help="output directory")
     return ap
 
@@ -215,12 +219,14 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
     sim = {"test_set": str(Path(args.test_set).resolve()) if args.test_set else "", "case": args.case,
            "map_size": args.map_size, "num_agents": n, "seed": args.seed, "density": args.density,
            "max_steps": args.max_steps, "episodes": args.episodes, "step_deadline_s": args.step_deadline,
-           "start_timeout_s": args.start_timeout, "lost_after_steps": args.lost_after,
+           "lost_after_steps": args.lost_after,
            "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
            "wait_for_peers": True, "pose_source": args.pose_source,
            "instance_file": getattr(args, "instance_file", ""), "resolution": getattr(args, "resolution", 1.0),
            "origin_x": getattr(args, "origin", (0.0, 0.0))[0], "origin_y": getattr(args, "origin", (0.0, 0.0))[1]}
+    if args.start_timeout is not None:  # else the simulator's own default, the one place it is set
+        sim["start_timeout_s"] = args.start_timeout
     sim.update(shield=getattr(args, "shield", "none"),
                shield_stall_steps=getattr(args, "shield_stall_steps", DEFAULT_STALL_STEPS),
                shield_top_priority=getattr(args, "shield_top_priority", False))
@@ -458,7 +464,7 @@ class Launcher:
             os.environ[DISCOVERY_ENV] = env[DISCOVERY_ENV]
         rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node("dcc_swarm_launcher", start_parameter_services=False)
-        last = {"step": -1}
+        progress = EpisodeProgress("none" if self.args.quiet else self.args.progress)
 
         def on_status(msg: EpisodeStatus) -> None:
             if msg.state != EpisodeStatus.STARTING:
@@ -467,12 +473,9 @@ class Launcher:
                 self.ended_episodes.add(msg.episode_id)
             elif msg.state == EpisodeStatus.ABORTED:
                 self.sim_aborted = True
-            if self.args.quiet or msg.step == last["step"] or msg.state == EpisodeStatus.STARTING:
-                return
-            last["step"] = msg.step
-            extra = f" | lost {list(msg.lost_ids)}" if len(msg.lost_ids) else ""
-            print(f"step {msg.step:4d} | on goal {msg.agents_on_goal:3d}/{msg.num_agents} | "
-                  f"requests {msg.requests:4d}{extra}", flush=True)
+            if msg.state != EpisodeStatus.STARTING:
+                progress.step(msg.episode_id, msg.step, msg.max_steps, msg.agents_on_goal, msg.num_agents,
+                              msg.requests, msg.episode_requests, list(msg.lost_ids))
 
         node.create_subscription(EpisodeStatus, STATUS_TOPIC, on_status, LATCHED_QOS)
         executor = SingleThreadedExecutor()  # one status subscription: the plain executor is enough
@@ -480,6 +483,7 @@ class Launcher:
         try:
             while not self.interrupted:
                 executor.spin_once(timeout_sec=0.1)
+                progress.tick()
                 if self.discovery_server is not None and not self.discovery_server.alive():
                     self.failure = (f"the discovery server failed (exit {self.discovery_server.proc.returncode}): "
                                     f"{self.discovery_server.last_line()}")
@@ -514,6 +518,7 @@ class Launcher:
                         self.failure = f"child {child.name} failed (exit {code}): {child.last_line()}"
                         return
         finally:
+            progress.close()
             node.destroy_node()
             rclpy.try_shutdown()
 
