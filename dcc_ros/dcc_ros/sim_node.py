@@ -90,7 +90,7 @@ class SimNode(Node):
         self.declare_parameter("episodes", 1)
         self.declare_parameter("step_deadline_s", 10.0)
         self.declare_parameter("lost_after_steps", 2)
-        self.declare_parameter("start_timeout_s", 120.0)
+        self.declare_parameter("start_timeout_s", 180.0)  # dozens of agent processes take minutes to match
         self.declare_parameter("wait_for_peers", True)
         self.declare_parameter("resolution", 1.0)
         self.declare_parameter("origin_x", 0.0)  # metres: the map frame's point at cell (0, 0)'s corner
