@@ -1,6 +1,6 @@
 """The decentralized swarm: real rclpy nodes in separate OS processes over Fast DDS.
 
-The bar: for the same policy file and instance, `dcc-swarm`'s trace equals the in-process per-agent rollout
+What must hold: for the same policy file and instance, `dcc-swarm`'s trace equals the in-process per-agent rollout
 (`dcc-eval --form per-agent --trace`) line for line, and the monitor's request count equals the trace's.
 """
 

@@ -83,7 +83,7 @@ class ImitationConfig:
     batch_size: int = 12  # sequences per update
     dataset_capacity: int = 65536  # aggregated dataset, in learnable steps
     # > 0: sample sequences in proportion to (largest cross-entropy of their first step over its agents) ** alpha,
-    # new chunks at the running maximum, as prioritized replay does with |TD|; 0 = uniform (sessions 1-4).
+    # new chunks at the running maximum, as prioritized replay does with |TD|; 0 = uniform.
     priority_alpha: float = 0.0
     lr: float = 5e-4
     lr_final: float = 0.0  # > 0: lr decays by cosine from `lr` to this over `lr_decay_updates` after resume
@@ -142,7 +142,7 @@ class FinetuneConfig:
     target_update_interval: int = 500
     updates_per_collect: int = 2
     collect_steps: int = 16
-    # The defaults are the recipe that shipped (session 8): 300 updates fitting V alone, then 340 of the dueling
+    # The defaults are the recipe that shipped: 300 updates fitting V alone, then 340 of the dueling
     # head alone, and stop. Past ~350 head updates success fell and requests rose in every run; training the
     # whole network collapsed within a few hundred updates (models/dcc_policy.md).
     total_updates: int = 640
@@ -161,12 +161,12 @@ class FinetuneConfig:
     heads_only_updates: int = 340
     frontier_prob: float = 0.8  # as the imitation run that the shipped fine-tune started from
     # > 0: that share of episodes has a team beyond the curriculum's largest, uniform in (its largest team,
-    # large_team_max] agents on its largest map (replay.max_agents must hold them). Session 9: one run at 0.5 gave
-    # the best validation checkpoint, one at 0.3 fell below the recipe; within the spread between seeds.
+    # large_team_max] agents on its largest map (replay.max_agents must hold them). 0.3-0.5 moved
+    # validation success by less than the spread between seeds (docs/experiments.md).
     large_team_prob: float = 0.0
     large_team_max: int = 32
     # > 0: that share of episodes restarts a recent failure shortly before it stalled (as ImitationConfig's), so
-    # the return of escaping a deadlock is sampled more often than fresh episodes reach one. Session 9: 0.3 hurt.
+    # the return of escaping a deadlock is sampled more often than fresh episodes reach one. 0.3 hurt.
     hard_start_prob: float = 0.0
     # > 0: add this times the imitation loss (cross-entropy of Q / imitation_temperature on PIBT's one-step
     # labels of the visited states) to the TD loss, as DQfD does: the return adjusts the policy while the
@@ -175,7 +175,7 @@ class FinetuneConfig:
     imitation_temperature: float = 0.1
     # > 0: the imitation term is DQfD's large-margin loss with this margin instead of the cross-entropy. It is zero
     # wherever the expert's action already leads by the margin, so it leaves the return to set Q elsewhere.
-    # Session 9: at 0.2 it slowed the decline after the heads-only window but did not raise the window's best.
+    # At 0.2 it slowed the decline after the heads-only window but did not raise the window's best.
     imitation_margin: float = 0.0
     # The TD loss's factor (1 = the paper's loss). Anchored to the expert with factor 1, the TD loss (1-4, against
     # 0.1-0.3 for the imitation term) drove the gradient and lost the imitation's success after ~250 updates:
