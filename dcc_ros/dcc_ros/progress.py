@@ -48,12 +48,12 @@ class EpisodeProgress:
         if new_episode or self._bar is None:  # a new episode gets a fresh bar against its step limit
             if self._bar is not None:
                 self._bar.close()
-            self._bar = tqdm(total=max_steps, desc="episode", unit="step", file=sys.stdout, dynamic_ncols=True,
-                             bar_format="{desc} {bar:20} {postfix} | {elapsed}, {rate_fmt}")
+            self._bar = tqdm(total=max_steps, unit="step", file=sys.stdout, dynamic_ncols=True,
+                             bar_format="episode {bar:20} {desc} | {elapsed}, {rate_fmt}")
         assert self._bar is not None
         self._bar.n = step + 1
-        self._bar.set_postfix_str(f"step {step + 1}/{max_steps} | on goal {on_goal}/{num_agents} | "
-                                  f"requests {episode_requests}{extra}", refresh=True)
+        self._bar.set_description_str(f"step {step + 1}/{max_steps} | on goal {on_goal}/{num_agents} | "
+                                      f"requests {episode_requests}{extra}", refresh=True)
 
     def close(self) -> None:
         if self._bar is not None:
