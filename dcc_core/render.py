@@ -144,7 +144,7 @@ class Renderer:
             if k < panel.steps:
                 status = f"step {step}  |  on goal {on_goal}/{n}  |  requests {len(pairs)} ({so_far} so far)"
             else:
-                status = f"after step {step - 1}: {on_goal}/{n} on goal  |  {so_far} requests"
+                status = f"after {step} steps: {on_goal}/{n} on goal  |  {so_far} requests"
             title.set_text(f"{panel.label}\n{status}" if panel.label else status)
 
     def _edges(self, pos: np.ndarray, pairs: list[list[int]]) -> tuple[list, list, list, list]:
