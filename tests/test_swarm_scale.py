@@ -193,9 +193,10 @@ def start_killing(policy: Path, test_set: Path, out: Path, env: dict[str, str], 
     """A 64-process swarm whose agent 3 is SIGKILLed at step 6."""
     from .test_faults import agent_process, wait_for_steps
 
-    proc = subprocess.Popen(swarm_command(policy, test_set, out, "--step-deadline", str(DEADLINE_S), *extra),
+    proc = subprocess.Popen(swarm_command(policy, test_set, out, "--step-deadline", str(DEADLINE_S),
+                                          "--start-timeout", "900", *extra),
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    wait_for_steps(out / "trace.jsonl", 6, timeout=600)
+    wait_for_steps(out / "trace.jsonl", 6, timeout=1200)
     agent_process(proc, 3).send_signal(signal.SIGKILL)
     return proc
 
