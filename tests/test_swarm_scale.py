@@ -232,16 +232,23 @@ def test_killed_agent_at_64_processes_is_respawned_and_rejoins(
 
     out = tmp_path / "o"
     proc = start_killing(lively_policy, sixty_four_agents, out, ros_env, "--max-steps", "100000", "--respawn")
+    log = out / "logs" / "dcc_agent_3.log"
     deadline = time.monotonic() + 600
-    while time.monotonic() < deadline and "agent 3 is back" not in (out / "logs" / "sim.log").read_text():
-        time.sleep(0.5)
-    wait_for_steps(out / "trace.jsonl", sum(1 for _ in (out / "trace.jsonl").open()) + 3, timeout=300)
+    while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
+        time.sleep(0.5)  # the respawned process is up and matched
+    killed_at = sum(1 for _ in (out / "trace.jsonl").open())
+    wait_for_steps(out / "trace.jsonl", killed_at + 5, timeout=300)
     proc.send_signal(signal.SIGINT)
     output, _ = proc.communicate(timeout=300)
     assert proc.returncode == 130, output
     assert "respawning dcc_agent_3" in output
     summary = json.loads((out / "summary.json").read_text())
+    # The loss and the rejoin: the launcher records the death and restart; forked from the zygote, the new
+    # process is often back before the step deadline, so the simulator need not have declared it lost.
+    assert [(r["process"], r["agents"], r["exit"]) for r in summary["respawns"]] == [("dcc_agent_3", [3], -9)]
     lost = [e for e in summary["lost_agents"] if e["agent"] == 3]
     back = [e for e in summary["rejoined_agents"] if e["agent"] == 3]
-    assert lost and back and back[0]["step"] > lost[0]["step"]
+    assert len(lost) == len(back) and all(b["step"] > lo["step"] for lo, b in zip(lost, back, strict=True))
+    trace = read_trace(out / "trace.jsonl")
+    assert any(rec["actions"][3] != 4 for rec in trace[killed_at + 2:]), "the respawned agent acts again"
     no_wait_past_the_bound(out)

@@ -399,6 +399,10 @@ class Launcher:
         self.sim_child: Child | None = None  # None: the simulator runs on another host (--no-sim)
         self.ended_episodes: set[int] = set()  # episodes the simulator's status reported ended
         self.sim_aborted = False
+        self.last_step = -1  # the latest step the simulator's status reported
+        # Agent processes restarted (--respawn): a forked one can be back before it misses a step, so the
+        # simulator may never see it lost; the launcher records each death and restart here.
+        self.respawns: list[dict] = []
 
     def spawn_all(self, n: int, files: dict[str, Path], env: dict[str, str], server_argv: list[str] | None = None
                   ) -> None:
@@ -469,6 +473,7 @@ class Launcher:
         def on_status(msg: EpisodeStatus) -> None:
             if msg.state != EpisodeStatus.STARTING:
                 self.episode_started = True
+                self.last_step = int(msg.step)
             if msg.state in (EpisodeStatus.SUCCEEDED, EpisodeStatus.TIMED_OUT):
                 self.ended_episodes.add(msg.episode_id)
             elif msg.state == EpisodeStatus.ABORTED:
@@ -511,6 +516,8 @@ class Launcher:
                     if self.args.respawn and child.agent_ids and code != 2:
                         child.restarts += 1
                         print(f"respawning {child.name} (exit {code}, restart {child.restarts})", flush=True)
+                        self.respawns.append({"process": child.name, "agents": child.agent_ids, "exit": code,
+                                              "step": self.last_step})
                         child.start(env)
                         continue
                     if code == 2 or not child.agent_ids or not self.episode_started:
@@ -635,6 +642,7 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(out / "weights", ignore_errors=True)  # the shared weights file (a copy of the policy's)
     summary = summarize(out, launcher.started)
     summary["discovery"] = discovery
+    summary["respawns"] = launcher.respawns
     if not launcher.failure and not launcher.interrupted and not summary["episodes"] and not args.no_sim:
         launcher.failure = "the simulator ended without running an episode (see " + str(out / "logs" / "sim.log") + ")"
     if (report := read_start_failure(out)) is not None:
