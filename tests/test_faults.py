@@ -156,7 +156,8 @@ def test_ten_percent_message_loss_never_deadlocks(lively_policy: Path, eight_age
 
 def test_fuzzing_node_changes_nothing(lively_policy: Path, eight_agents: Path, ros_env: dict[str, str],
                                       tmp_path: Path) -> None:
-    steps = 40
+    # Long enough for the flood to reach 1000 messages while the episode runs: forked agents step fast.
+    steps = 96
     out = tmp_path / "o"
     swarm = subprocess.Popen(swarm_command(lively_policy, eight_agents, out, "--max-steps", str(steps)), env=ros_env,
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
