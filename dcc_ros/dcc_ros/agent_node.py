@@ -36,32 +36,21 @@ from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
 from dcc_core.protocol import COMM_MODES
 
-from .common import (
+from .auth import sign, swarm_key, verify
+from .codec import MESSAGE_SIZE, AgentObservation, decode_observation, float_array, vector_of
+from .drops import DropCounter
+from .geometry import cell_center
+from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
+from .runtime import make_executor, spin_while
+from .topics import (
     COMMANDED_TOPIC,
-    LATCHED_QOS,
-    LATCHED_READER_QOS,
-    MESSAGE_SIZE,
-    WRITER_QOS,
-    AgentObservation,
-    DropCounter,
     action_topic,
-    cell_center,
-    decode_observation,
-    float_array,
     goal_pose_topic,
-    inbox_qos,
-    make_executor,
     markers_topic,
     observation_topic,
     ready_topic,
     reply_topic,
     request_topic,
-    sign,
-    spin_while,
-    swarm_key,
-    vector_of,
-    verify,
-    writer_qos,
 )
 
 EMPTY = np.zeros(0, dtype=np.float32)

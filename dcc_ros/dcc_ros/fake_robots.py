@@ -13,7 +13,9 @@ import numpy as np
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rclpy.node import Node
 
-from .common import EVENT_QOS, LATCHED_QOS, POSES_TOPIC, goal_pose_topic, robot_pose_topic, run_node
+from .qos import EVENT_QOS, LATCHED_QOS
+from .runtime import run_node
+from .topics import POSES_TOPIC, goal_pose_topic, robot_pose_topic
 
 
 class FakeRobots(Node):

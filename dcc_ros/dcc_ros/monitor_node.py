@@ -23,18 +23,10 @@ from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
-from .common import (
-    COMM_STATS_TOPIC,
-    EVENT_QOS,
-    LATCHED_QOS,
-    STATUS_TOPIC,
-    inbox_qos,
-    reply_topic,
-    request_topic,
-    run_node,
-    swarm_key,
-    verify,
-)
+from .auth import swarm_key, verify
+from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
+from .runtime import run_node
+from .topics import COMM_STATS_TOPIC, STATUS_TOPIC, reply_topic, request_topic
 
 DRAIN_SETTLE_S = 0.5  # an ended episode closes when its requests are all counted and this long passed quietly,
 DRAIN_QUIET_S = 2.0  # or after this long without one of its messages,

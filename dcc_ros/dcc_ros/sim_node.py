@@ -25,34 +25,28 @@ from rclpy.node import Node
 from std_msgs.msg import Bool
 
 from dcc_core.grid import NUM_ACTIONS, STAY
-from dcc_core.shield import DEFAULT_STALL_STEPS, ShieldConfig
+from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, ShieldConfig
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, fov_neighbours
 
-from .common import (
+from .auth import sign, swarm_key, verify
+from .codec import encode_observation
+from .drops import DropCounter
+from .geometry import cell_center, point_to_cell
+from .instance_source import load_instance
+from .qos import EVENT_QOS, INBOX_QOS, LATCHED_QOS
+from .runtime import run_node, spin_while
+from .topics import (
     COMMANDED_TOPIC,
-    EVENT_QOS,
     GOALS_TOPIC,
-    INBOX_QOS,
-    LATCHED_QOS,
     MAP_TOPIC,
     POSES_TOPIC,
     STATUS_TOPIC,
-    DropCounter,
     action_topic,
-    cell_center,
-    encode_observation,
     observation_topic,
-    point_to_cell,
     ready_topic,
     robot_pose_topic,
-    run_node,
-    sign,
-    spin_while,
-    swarm_key,
-    verify,
 )
-from .instance_source import load_instance
 
 
 @dataclass
@@ -106,6 +100,8 @@ class SimNode(Node):
         self.declare_parameter("shield", "none")
         self.declare_parameter("shield_stall_steps", DEFAULT_STALL_STEPS)
         self.declare_parameter("shield_top_priority", False)
+        self.declare_parameter("shield_rescue_after", DEFAULT_RESCUE_AFTER)
+        self.declare_parameter("shield_rescue_steps", DEFAULT_RESCUE_STEPS)
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.case = int(p("case"))
@@ -133,7 +129,8 @@ class SimNode(Node):
             raise ValueError(f"pose_source must be 'grid' or 'robots', got {self.pose_source!r}")
         self.robot_deadline = float(p("robot_deadline_s"))
         self.shield_config = ShieldConfig(str(p("shield")), int(p("shield_stall_steps")),
-                                          bool(p("shield_top_priority")))
+                                          bool(p("shield_top_priority")), int(p("shield_rescue_after")),
+                                          int(p("shield_rescue_steps")))
         self.shield = self.shield_config.make(grid, goals, self.world.goal_distances)
         self.robot_cells: dict[int, tuple[int, int]] = {}
         self.driving_since: float | None = None

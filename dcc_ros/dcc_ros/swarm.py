@@ -35,9 +35,10 @@ from pathlib import Path
 import yaml
 
 from dcc_core.protocol import COMM_MODES
-from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS
-from dcc_ros.common import EXECUTORS, SWARM_KEY_ENV
+from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
+from dcc_ros.auth import SWARM_KEY_ENV
 from dcc_ros.progress import PROGRESS_MODES, EpisodeProgress
+from dcc_ros.runtime import EXECUTORS
 
 PR_SET_PDEATHSIG = 1
 # Above this many agent processes `--discovery auto` starts a discovery server (README: at 4 processes both modes
@@ -167,6 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's order")
     ap.add_argument("--shield-top-priority", action="store_true",
                     help="cs-pibt: the top-priority agent always takes PIBT's distance order")
+    ap.add_argument("--shield-rescue-after", type=int, default=DEFAULT_RESCUE_AFTER,
+                    help="cs-pibt: an agent no closer to its goal for this many steps starts a rescue: the expert's "
+                         "plan for a few steps (0: never)")
+    ap.add_argument("--shield-rescue-steps", type=int, default=DEFAULT_RESCUE_STEPS,
+                    help="cs-pibt: steps of the expert's plan one rescue executes")
     ap.add_argument("--no-auth", action="store_true",
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
     ap.add_argument("--executor", choices=list(EXECUTORS), default="events",
@@ -229,7 +235,9 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
         sim["start_timeout_s"] = args.start_timeout
     sim.update(shield=getattr(args, "shield", "none"),
                shield_stall_steps=getattr(args, "shield_stall_steps", DEFAULT_STALL_STEPS),
-               shield_top_priority=getattr(args, "shield_top_priority", False))
+               shield_top_priority=getattr(args, "shield_top_priority", False),
+               shield_rescue_after=getattr(args, "shield_rescue_after", DEFAULT_RESCUE_AFTER),
+               shield_rescue_steps=getattr(args, "shield_rescue_steps", DEFAULT_RESCUE_STEPS))
     monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
                "bag_storage": args.bag_storage,
                "best_effort": args.best_effort}
@@ -462,7 +470,8 @@ class Launcher:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        from dcc_ros.common import LATCHED_QOS, STATUS_TOPIC
+        from dcc_ros.qos import LATCHED_QOS
+        from dcc_ros.topics import STATUS_TOPIC
 
         if env.get(DISCOVERY_ENV):  # the launcher's own node finds the swarm through the same server
             os.environ[DISCOVERY_ENV] = env[DISCOVERY_ENV]
@@ -589,6 +598,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.shield_stall_steps < 0:
         print(f"dcc-swarm: --shield-stall-steps must be >= 0, got {args.shield_stall_steps}", file=sys.stderr)
+        return 2
+    if args.shield_rescue_after < 0 or args.shield_rescue_steps < 1:
+        print(f"dcc-swarm: --shield-rescue-after must be >= 0 and --shield-rescue-steps >= 1, got "
+              f"{args.shield_rescue_after} and {args.shield_rescue_steps}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,38 @@
+"""QoS profiles of the swarm: every node chooses its QoS through this module."""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# Latched state (map, status, the current observation): a node that (re)joins late gets the latest one.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Protocol inboxes: reliable, and transient local so that a request sent on a freshly created publisher
+# before discovery matched it is still delivered on match. Readers keep a deep queue: a burst of junk
+# from another writer (a flood, a fuzzer) must not push a genuine message out before it is taken.
+READER_DEPTH = 1000
+INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Readers of latched topics (observations): late joiners still get the latest, floods do not displace it.
+LATCHED_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Protocol writers keep one sample per step of a whole 40x40 episode (256 steps): a reader matched late (the
+# monitor, when a 64-agent swarm creates its publishers mid-episode and discovery takes many steps) still
+# receives every message the writer sent.
+WRITER_DEPTH = 256
+WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=WRITER_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+BEST_EFFORT_INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH,
+                                   reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+BEST_EFFORT_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
+                                    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+
+def inbox_qos(best_effort: bool) -> QoSProfile:
+    return BEST_EFFORT_INBOX_QOS if best_effort else INBOX_QOS
+
+
+def writer_qos(best_effort: bool) -> QoSProfile:
+    return BEST_EFFORT_WRITER_QOS if best_effort else WRITER_QOS

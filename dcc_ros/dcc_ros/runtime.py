@@ -1,0 +1,88 @@
+"""Node entry points: the executor, the spin loop (with optional profiling) and the shared `main`."""
+
+from __future__ import annotations
+
+import cProfile
+import os
+import sys
+import time
+from collections.abc import Callable
+
+import rclpy
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+EXECUTORS = ("events", "single")
+
+
+def make_executor(kind: str) -> Executor:
+    """The executor every dcc_ros process spins.
+
+    "events" (default): rclpy's C++ EventsExecutor, which dispatches each message or timer event straight
+    to its callback; measured here it costs the agents about 40 % less CPU per step than "single", rclpy's
+    SingleThreadedExecutor, which rebuilds its wait set in Python on every wake-up.
+    """
+    if kind == "events":
+        from rclpy.experimental.events_executor import EventsExecutor
+
+        return EventsExecutor()
+    if kind == "single":
+        return SingleThreadedExecutor()
+    raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
+
+
+# Set to a folder, every dcc_ros process writes a cProfile of its spin there (`python -m pstats FILE`).
+PROFILE_ENV = "DCC_PROFILE_DIR"
+
+
+def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True, period_s: float = 0.1) -> None:
+    """Spin until shutdown (Ctrl-C, SIGTERM) or until `keep_going()` is false.
+
+    A loop of bounded `spin_once` calls rather than `spin()`: the EventsExecutor's `spin()` of rclpy 7.1 does not
+    return after a shutdown from a signal handler (it busy-loops), `spin_once` does.
+    """
+    profile_dir = os.environ.get(PROFILE_ENV, "")
+    profiler = cProfile.Profile(time.thread_time) if profile_dir else None  # CPU time of this thread
+    if profiler is not None:
+        profiler.enable()
+    try:
+        while rclpy.ok() and keep_going():
+            executor.spin_once(timeout_sec=period_s)
+    finally:
+        if profiler is not None:
+            profiler.disable()
+            os.makedirs(profile_dir, exist_ok=True)
+            stem = os.path.join(profile_dir, f"{os.path.basename(sys.argv[0])}_{os.getpid()}")
+            part = 0
+            while os.path.exists(f"{stem}_{part}.prof"):  # a process may spin more than once
+                part += 1
+            profiler.dump_stats(f"{stem}_{part}.prof")
+
+
+def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = None,
+             spin: Callable[[Executor, Node], None] = lambda ex, _node: spin_while(ex),
+             close: Callable[[Node], None] | None = None) -> int:
+    """The shared `main` of the dcc_ros nodes: a node that refuses its parameters exits 2 with one line
+    on stderr; Ctrl-C / SIGTERM end the spin; `close` always runs (files flushed, records written).
+    Every node takes the `executor` parameter (see `make_executor`); a node's `exit_code` attribute, if it
+    has one, is the process's exit status."""
+    rclpy.init(args=argv)
+    try:
+        node = make_node()
+        executor = make_executor(str(node.declare_parameter("executor", "events").value))
+    except (ValueError, OSError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor.add_node(node)
+    try:
+        spin(executor, node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if close is not None:
+            close(node)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return int(getattr(node, "exit_code", 0))
