@@ -5,6 +5,7 @@
              [--comm-mode dcc|rr-n2|none] [--form batched|per-agent] [--json OUT] [--trace OUT.jsonl]
              [--workers K] [--max-steps T] [--expert-time-limit S] [--no-progress]
              [--shield none|cs-pibt] [--shield-stall-steps K] [--shield-top-priority]
+             [--shield-rescue-after R] [--shield-rescue-steps H]
 
 Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
 maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
@@ -43,7 +44,7 @@ import numpy as np
 from dcc_core import expert, testsets
 from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
 from dcc_core.protocol import COMM_MODES
-from dcc_core.shield import DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
+from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, default_max_steps
 
@@ -190,6 +191,7 @@ class CaseResult:
     compute_s: float  # wall time of the case in its process
     trace: list[TraceStep] | None = None
     shield_changes: int = 0  # actions the shield changed (applied != proposed)
+    shield_rescued_steps: int = 0  # steps the shield executed from a rescue plan
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
@@ -225,7 +227,7 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
             trace.append((world.t - 1, positions, actions, result.rewards, requests, proposed))
     steps = world.t if world.done else world.max_steps
     return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace,
-                      guard.changed if guard is not None else 0)
+                      guard.changed if guard is not None else 0, guard.rescued_steps if guard is not None else 0)
 
 
 # Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
@@ -293,6 +295,9 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
         "shield_stall_steps": spec.shield.stall_steps,
         "shield_top_priority": spec.shield.top_priority,
         "avg_shield_changes": float(np.mean([r.shield_changes for r in results])),
+        "shield_rescue_after": spec.shield.rescue_after,
+        "shield_rescue_steps": spec.shield.rescue_steps,
+        "avg_shield_rescued_steps": float(np.mean([r.shield_rescued_steps for r in results])),
         "per_case": [{"case": r.case, "success": r.success, "steps": r.steps, "requests": r.requests}
                      for r in results],
     }
@@ -447,6 +452,11 @@ def build_parser() -> argparse.ArgumentParser:
                              f"distance order (0: never; default {DEFAULT_STALL_STEPS})")
     parser.add_argument("--shield-top-priority", action="store_true",
                         help="cs-pibt: the top-priority agent always takes PIBT's distance order")
+    parser.add_argument("--shield-rescue-after", type=_non_negative_int, default=DEFAULT_RESCUE_AFTER,
+                        help="cs-pibt: when an agent has not come closer to its goal for this many steps, run the "
+                             f"expert's plan for a while (0: never; default {DEFAULT_RESCUE_AFTER})")
+    parser.add_argument("--shield-rescue-steps", type=_positive_int, default=DEFAULT_RESCUE_STEPS,
+                        help=f"cs-pibt: steps of the expert's plan a rescue executes (default {DEFAULT_RESCUE_STEPS})")
     return parser
 
 
@@ -477,7 +487,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit,
-                      ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority))
+                      ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority,
+                                   args.shield_rescue_after, args.shield_rescue_steps))
     if spec.builtin and (args.comm_mode or args.form or args.shield != "none"):
         parser.error(f"--comm-mode, --form and --shield apply to learned policies, not to the built-in {spec.name!r}")
     if (args.test_set is None) == (args.map is None):

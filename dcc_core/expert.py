@@ -48,6 +48,9 @@ class SolverConfig:
 
     # Seeds the PIBT tie-breaking and LaCAM's successor order; equal seeds give equal plans.
     seed: int = 0
+    # A budget of search iterations per connected group, beside the time limit: unlike the clock it gives
+    # the same answer on every machine (the shield's rescue plans need that for identical traces).
+    max_iterations: int | None = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -290,9 +293,9 @@ class _HighNode:
 
 
 def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: float,
-           max_steps: int) -> list[list[int]] | None:
+           max_steps: int, max_iterations: int | None = None) -> list[list[int]] | None:
     """LaCAM's depth-first search; the plan (list of configurations) or None (none within
-    ``max_steps`` found before ``deadline``, or the search space is exhausted)."""
+    ``max_steps`` found before ``deadline`` and within ``max_iterations``, or the search space is exhausted)."""
     goals = inst.goals
     n = len(starts)
     pibt = _PIBT(inst, rng)
@@ -307,6 +310,8 @@ def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: flo
     while open_stack:
         iterations += 1
         if iterations % 32 == 0 and time.perf_counter() > deadline:
+            return None
+        if max_iterations is not None and iterations > max_iterations:
             return None
         high = open_stack[-1]
         if not high.tree or high.depth >= max_steps:
@@ -378,7 +383,7 @@ def solve(
         members = np.flatnonzero(group_of == label)
         inst = _Instance(grid, goals[members], dist[members])
         rng = random.Random(config.seed)
-        part = _lacam(inst, inst.flat(starts[members]), rng, deadline, max_steps)
+        part = _lacam(inst, inst.flat(starts[members]), rng, deadline, max_steps, config.max_iterations)
         if part is None:
             return None
         cells = inst.cells(part)

@@ -12,6 +12,14 @@ priority walks a shortest path; learned preferences lose that. So an agent that 
 goal in the last ``stall_steps`` steps, and with ``top_priority`` the agent of the highest priority, takes
 PIBT's own distance order (with its swap technique) instead of its Q order.
 
+Rescue. PIBT's guarantee needs a biconnected map; in corridors a group can still fall into a livelock that
+no priority order leaves (two agents trading a corridor mouth back and forth). When some agent off its goal
+has not come closer to it for ``rescue_after`` steps, the shield asks the expert (``expert.solve``, LaCAM,
+with a budget of search iterations rather than seconds, so every machine plans the same) for a joint plan from
+the current configuration and executes its next ``rescue_steps`` steps; then the agents' own preferences
+resume. A rescue overrides the policy for every agent, so the count of rescued steps is reported beside the
+shield's changed actions.
+
 ``cs_pibt`` is a pure function of (grid, positions, goals, Q values, priorities, which agents take the
 distance order); ``CSPIBTShield`` carries the history along one episode (priorities and distances) and is
 what ``dcc-eval --shield cs-pibt`` and the ROS simulator (``dcc-swarm --shield cs-pibt``) run.
@@ -27,14 +35,36 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcc_core.expert import _PIBT, _checked, _initial_priorities, _Instance, _next_priorities, _order
+from dcc_core.expert import (
+    _PIBT,
+    SolverConfig,
+    _checked,
+    _initial_priorities,
+    _Instance,
+    _next_priorities,
+    _order,
+    plan_actions,
+    solve,
+)
 from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
 
-__all__ = ["DEFAULT_STALL_STEPS", "SHIELDS", "CSPIBTShield", "ShieldConfig", "cs_pibt"]
+__all__ = [
+    "DEFAULT_RESCUE_AFTER",
+    "DEFAULT_RESCUE_ITERATIONS",
+    "DEFAULT_RESCUE_STEPS",
+    "DEFAULT_STALL_STEPS",
+    "SHIELDS",
+    "CSPIBTShield",
+    "ShieldConfig",
+    "cs_pibt",
+]
 
 SHIELDS = ("none", "cs-pibt")
-# Chosen on the validation sets (data/validation), see the README's "Shielded execution".
+# Chosen on the validation sets (data/validation), see docs/shield.md.
 DEFAULT_STALL_STEPS = 8
+DEFAULT_RESCUE_AFTER = 24
+DEFAULT_RESCUE_STEPS = 16
+DEFAULT_RESCUE_ITERATIONS = 4000
 
 
 def _preferences(inst: _Instance, config: list[int], q: np.ndarray, pinned: np.ndarray) -> list[list[int]]:
@@ -151,12 +181,20 @@ class CSPIBTShield:
     the fraction on it) and each agent's distance to its goal over the last ``stall_steps`` steps: an agent
     whose distance now is no smaller than ``stall_steps`` steps ago (and that is off its goal) takes PIBT's
     distance order; so does the top-priority agent when ``top_priority``. ``stall_steps=0``: never.
+    An agent that has not come closer to its goal than ever before for ``rescue_after`` steps starts a rescue
+    (module docstring); ``rescue_after=0``: never.
     """
 
     def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None,
-                 stall_steps: int = DEFAULT_STALL_STEPS, top_priority: bool = False) -> None:
-        if stall_steps < 0:
-            raise ValueError(f"stall_steps must be >= 0, got {stall_steps}")
+                 stall_steps: int = DEFAULT_STALL_STEPS, top_priority: bool = False,
+                 rescue_after: int = 0, rescue_steps: int = DEFAULT_RESCUE_STEPS,
+                 rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS) -> None:
+        for name, value in (("stall_steps", stall_steps), ("rescue_after", rescue_after)):
+            if value < 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        for name, value in (("rescue_steps", rescue_steps), ("rescue_iterations", rescue_iterations)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
         self.grid, _, self.goals = _checked(grid, goals, goals, "goal")
         dist = distance_maps(self.grid, self.goals) if dist is None else np.asarray(dist)
         self.inst = _Instance(self.grid, self.goals, dist)
@@ -166,6 +204,16 @@ class CSPIBTShield:
         self.priorities: list[float] | None = None
         self.history: deque[np.ndarray] = deque(maxlen=stall_steps + 1)
         self.changed = 0  # actions the shield changed so far (executed != proposed)
+        self.rescue_after = rescue_after
+        self.rescue_steps = rescue_steps
+        self.rescue_iterations = rescue_iterations
+        self.rescues = 0  # rescue plans made
+        self.rescued_steps = 0  # steps executed from a rescue plan
+        self._best: np.ndarray | None = None  # each agent's smallest distance to its goal so far
+        self._stuck: np.ndarray | None = None  # steps since that distance last fell (0 on the goal)
+        self._plan: np.ndarray | None = None  # (T+1, n, 2) configurations of the rescue under way
+        self._plan_actions: np.ndarray | None = None
+        self._plan_offset = 0
 
     def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
                  pinned: np.ndarray | None = None) -> np.ndarray:
@@ -185,11 +233,41 @@ class CSPIBTShield:
             distance_order = (dist >= self.history[0]) & (dist > 0)
         if self.top_priority:
             distance_order[_order(self.priorities)[0]] = True
-        actions = _shield_step(self.inst, self.pibt, config, q, self.priorities, distance_order,
-                               _mask(pinned, n, "pinned"))
+        pinned = _mask(pinned, n, "pinned")
+        actions = self._rescue(positions, dist, pinned)
+        if actions is None:
+            actions = _shield_step(self.inst, self.pibt, config, q, self.priorities, distance_order, pinned)
         if proposed is not None:
             self.changed += int((actions != np.asarray(proposed)).sum())
         return actions
+
+
+    def _rescue(self, positions: np.ndarray, dist: np.ndarray, pinned: np.ndarray) -> np.ndarray | None:
+        """This step's actions from a rescue plan, or None to shield the agents' own preferences."""
+        if self._best is None:
+            self._best, self._stuck = dist.copy(), np.zeros(len(dist), dtype=np.int64)
+        else:
+            closer = dist < self._best
+            self._best = np.minimum(self._best, dist)
+            self._stuck = np.where(closer | (dist == 0), 0, self._stuck + 1)
+        on_plan = (self._plan is not None and self._plan_offset < min(len(self._plan_actions), self.rescue_steps)
+                   and np.array_equal(self._plan[self._plan_offset], positions))
+        if not on_plan:
+            self._plan = None
+            # An agent that sent no action cannot follow a joint plan: no rescue while one is pinned.
+            if self.rescue_after == 0 or pinned.any() or self._stuck.max() < self.rescue_after:
+                return None
+            self._stuck[:] = 0  # the next rescue waits another rescue_after steps, found or not
+            plan = solve(self.grid, positions, self.goals, max_steps=512, time_limit_s=float("inf"),
+                         config=SolverConfig(max_iterations=self.rescue_iterations))
+            if plan is None or len(plan) < 2:
+                return None
+            self.rescues += 1
+            self._plan, self._plan_actions, self._plan_offset = plan, plan_actions(plan), 0
+        actions = self._plan_actions[self._plan_offset]
+        self._plan_offset += 1
+        self.rescued_steps += 1
+        return actions.copy()
 
 
 @dataclass(frozen=True)
@@ -199,15 +277,24 @@ class ShieldConfig:
     name: str = "none"
     stall_steps: int = DEFAULT_STALL_STEPS
     top_priority: bool = False
+    rescue_after: int = DEFAULT_RESCUE_AFTER  # 0: no rescue
+    rescue_steps: int = DEFAULT_RESCUE_STEPS
+    rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS
 
     def __post_init__(self) -> None:
         if self.name not in SHIELDS:
             raise ValueError(f"unknown shield {self.name!r}: expected one of {', '.join(SHIELDS)}")
         if self.stall_steps < 0:
             raise ValueError(f"shield stall steps must be >= 0, got {self.stall_steps}")
+        if self.rescue_after < 0:
+            raise ValueError(f"shield rescue-after must be >= 0, got {self.rescue_after}")
+        if self.rescue_steps < 1 or self.rescue_iterations < 1:
+            raise ValueError(f"shield rescue steps and iterations must be >= 1, got {self.rescue_steps} "
+                             f"and {self.rescue_iterations}")
 
     def make(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None) -> CSPIBTShield | None:
         """The shield for one episode; None for "none"."""
         if self.name == "none":
             return None
-        return CSPIBTShield(grid, goals, dist, self.stall_steps, self.top_priority)
+        return CSPIBTShield(grid, goals, dist, self.stall_steps, self.top_priority, self.rescue_after,
+                            self.rescue_steps, self.rescue_iterations)

@@ -105,6 +105,37 @@ def test_the_stall_rule_is_what_breaks_the_corridor_livelock() -> None:
     assert rollout(grid, starts, goals, CSPIBTShield(grid, goals, stall_steps=0, top_priority=True))[0]
 
 
+def test_a_rescue_plan_ends_a_livelock_the_preferences_cannot_leave() -> None:
+    """Without the stall rule the corridor pair trades places forever; a rescue (the expert's plan from the
+    livelocked configuration) ends it, and only once the pair has been stuck for rescue_after steps."""
+    grid = corridor_with_pocket()
+    starts, goals = np.array([[1, 0], [1, 6]]), np.array([[1, 6], [1, 0]])
+    shield = CSPIBTShield(grid, goals, stall_steps=0, rescue_after=6, rescue_steps=32)
+    solved, steps = rollout(grid, starts, goals, shield)
+    assert solved and shield.rescues >= 1 and 0 < shield.rescued_steps <= steps
+    assert steps > 6  # the first steps are the policy's own, under CS-PIBT
+    # A rescue executes at most rescue_steps plan steps before the preferences resume.
+    short = CSPIBTShield(grid, goals, stall_steps=0, rescue_after=6, rescue_steps=1)
+    rollout(grid, starts, goals, short, steps=20)
+    assert short.rescues >= 1 and short.rescued_steps == short.rescues
+
+
+def test_no_rescue_while_an_agent_is_pinned() -> None:
+    """An agent that sent no action cannot follow a joint plan, so the shield keeps to CS-PIBT."""
+    grid = corridor_with_pocket()
+    starts, goals = np.array([[1, 0], [1, 6], [0, 3]]), np.array([[1, 6], [1, 0], [0, 3]])
+    shield = CSPIBTShield(grid, goals, stall_steps=0, rescue_after=2)
+    dist = distance_maps(grid, goals)
+    positions = starts
+    for _ in range(20):
+        q = greedy_q(grid, dist, positions)
+        actions = shield(positions, q, pinned=np.array([False, False, True]))
+        assert actions[2] == STAY
+        positions, collided = resolve_moves(grid, positions, actions)
+        assert not collided.any()
+    assert shield.rescues == 0
+
+
 def test_pinned_agents_stay_and_are_never_pushed() -> None:
     grid = corridor_with_pocket()
     positions, goals = np.array([[1, 2], [1, 3]]), np.array([[1, 6], [1, 3]])
@@ -206,6 +237,12 @@ def test_bad_input_is_refused_in_one_line() -> None:
         ShieldConfig("pibt")
     with pytest.raises(ValueError, match="stall steps must be >= 0"):
         ShieldConfig("cs-pibt", stall_steps=-1)
+    with pytest.raises(ValueError, match="rescue-after must be >= 0"):
+        ShieldConfig("cs-pibt", rescue_after=-1)
+    with pytest.raises(ValueError, match="rescue steps and iterations must be >= 1"):
+        ShieldConfig("cs-pibt", rescue_steps=0)
+    with pytest.raises(ValueError, match="rescue_iterations must be >= 1"):
+        CSPIBTShield(grid, goals, rescue_iterations=0)
 
 
 class StubbornPolicy:

@@ -159,15 +159,23 @@ def test_monitor_records_a_rosbag_with_every_request(lively_policy: Path, instan
     assert replies == summary["replies"]
 
 
-def test_shielded_swarm_trace_equals_shielded_in_process_rollout(lively_policy: Path, instance_files: list[Path],
+@pytest.mark.parametrize("rescue_after", [None, "3"])
+def test_shielded_swarm_trace_equals_shielded_in_process_rollout(rescue_after: str | None, lively_policy: Path,
+                                                                   instance_files: list[Path],
                                                                    ros_env: dict[str, str], tmp_path: Path) -> None:
     """`--shield cs-pibt`: the agents' Q values travel in dcc_msgs/Action and the simulator applies CS-PIBT;
-    the trace (proposed and applied actions) equals `dcc-eval --form per-agent --shield cs-pibt` line for line."""
+    the trace (proposed and applied actions) equals `dcc-eval --form per-agent --shield cs-pibt` line for line.
+    With a short rescue-after the simulator also executes rescue plans, and they match too."""
     test_set = instance_files[8]  # 12 agents on 16x16: the lively policy's moves collide here
-    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4",
-                     "--shield", "cs-pibt")
+    shield = ["--shield", "cs-pibt"] + (["--shield-rescue-after", rescue_after] if rescue_after else [])
+    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4", *shield)
     assert done.returncode == 0, done.stdout + done.stderr
-    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, "--shield", "cs-pibt")
+    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, *shield,
+                   "--json", str(tmp_path / "eval.json"))
+    if rescue_after:
+        record = json.loads((tmp_path / "eval.json").read_text())
+        record = record[0] if isinstance(record, list) else record
+        assert record["avg_shield_rescued_steps"] > 0, "the rescue should have run"
     swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
     expected = read_trace(tmp_path / "eval.jsonl")
     assert len(swarm) == len(expected) > 0
