@@ -1,28 +1,66 @@
-# Example parameter file (ros2 conventions). `dcc-swarm` writes its own per run into --out.
+# The defaults of every dcc_ros node, one section per node (ros2 params-file form:
+# `dcc_sim --ros-args --params-file dcc_ros/config/swarm.yaml`). dcc-swarm and launch/swarm.launch.py start
+# from these values, their flags and launch arguments override them; the nodes' own defaults equal them
+# (dcc_ros.params; tests/test_params.py). The shield's tuning (stall and rescue steps) is dcc_core.shield's,
+# shared with dcc-eval, so it is not repeated here. Floats keep their ".0": a parameter's type is fixed.
 dcc_sim:
   ros__parameters:
+    test_set: ""          # a test-set file; else instance_file; else a random instance from seed
+    instance_file: ""     # .npz of grid, starts, goals (dcc-swarm --map writes one)
+    case: 0
     map_size: 20
     num_agents: 8
     seed: 0
     density: 0.3
     max_steps: 0          # 0: by size, 256 up to 40x40, 386 up to 80x80 (the paper's), more beyond
+    episodes: 1
     step_deadline_s: 10.0
     lost_after_steps: 2
+    start_timeout_s: 180.0  # dozens of agent processes take minutes to match
+    wait_for_peers: true
     resolution: 1.0       # metres per cell of the OccupancyGrid
     origin_x: 0.0         # metres: the map frame's point at cell (0, 0)'s corner
     origin_y: 0.0
-    instance_file: ""     # .npz of grid, starts, goals (dcc-swarm --map writes one); else test_set or random
+    trace_path: ""
+    result_path: ""
+    instance_path: ""     # .npz of grid, starts, goals, for renderers
+    pose_source: grid     # grid, or robots: cells from /agent_<i>/pose
+    robot_deadline_s: 30.0
+    shield: none          # none (the paper's rule) or cs-pibt
+    shield_top_priority: false
     executor: events      # every node: events (rclpy's C++ EventsExecutor) or single (SingleThreadedExecutor)
 dcc_monitor:
   ros__parameters:
     num_agents: 8
-    out_dir: out/monitor
+    out_dir: ""           # empty: count and publish CommStats, write no files
+    bag_path: ""          # a rosbag2 of the protocol topics
+    bag_storage: mcap     # mcap (Jazzy's default) or sqlite3
+    best_effort: false
     executor: events
-/**:
+dcc_agent_host:           # one agent process (agent_ids is its own: "3", "0,2,5", "4-7")
   ros__parameters:
-    policy: models/dcc_policy.pt
-    num_agents: 8
+    policy: ""            # the TorchScript policy file (required)
+    precreate_publishers: true
+    shared_weights_dir: ""
+    num_agents: 0         # 0: unknown (no range check, no publishers created ahead)
     comm_mode: ""         # empty: the mode recorded in the policy file
     request_timeout_s: 2.0
     reply_timeout_s: 2.0
+    best_effort: false
+    publish_markers: false
+    resolution: 1.0
+    publish_goal_pose: false
+    inject_drop_rate: 0.0
+    inject_delay_s: 0.0
+    inject_seed: 0
+    inbox_readers: 1
+    executor: events
+dcc_fake_robots:
+  ros__parameters:
+    num_agents: 8
+    speed: 4.0            # metres per second
+    noise_std: 0.05       # metres, on every reported pose
+    rate_hz: 30.0
+    seed: 0
+    stuck_ids: [-1]       # robots that never move; -1: none
     executor: events

@@ -40,6 +40,7 @@ from .auth import sign, swarm_key, verify
 from .codec import MESSAGE_SIZE, AgentObservation, decode_observation, float_array, vector_of
 from .drops import DropCounter
 from .geometry import cell_center
+from .params import declare_config
 from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
 from .runtime import make_executor, spin_while
 from .topics import (
@@ -91,7 +92,8 @@ class Outbox:
 
 @dataclass
 class AgentConfig:
-    """The agent's ROS parameters (declared on the host node, see `main`)."""
+    """The agent's ROS parameters, declared on the host node (see `main`; defaults: the `dcc_agent_host` section
+    of config/swarm.yaml)."""
 
     num_agents: int = 0
     comm_mode: str = ""  # empty: the policy file's own mode
@@ -508,9 +510,7 @@ def main(argv: list[str] | None = None) -> int:
     host.declare_parameter("executor", "events")
     # Agent processes of one machine map one copy of the weights from a file here ("": private copies).
     host.declare_parameter("shared_weights_dir", "")
-    defaults = AgentConfig()
-    for name, value in vars(defaults).items():
-        host.declare_parameter(name, value)
+    config = declare_config(host, AgentConfig)
     g = host.get_parameter
     nodes: list[AgentNode] = []
     try:
@@ -528,7 +528,6 @@ def main(argv: list[str] | None = None) -> int:
             if str(g("shared_weights_dir").value):
                 policy.share_weights(str(g("shared_weights_dir").value))
             warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
-        config = AgentConfig(**{name: g(name).value for name in vars(defaults)})
         for i in ids:
             node = AgentNode(i, policy, config)
             nodes.append(node)

@@ -8,32 +8,40 @@ listed in `stuck_ids` never move (to exercise the simulator's robot deadline).
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass, field
 
 import numpy as np
 from geometry_msgs.msg import PoseArray, PoseStamped
 from rclpy.node import Node
 
+from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS
 from .runtime import run_node
 from .topics import POSES_TOPIC, goal_pose_topic, robot_pose_topic
 
 
+@dataclass
+class FakeRobotsConfig:
+    """The fake robots' ROS parameters (defaults: the `dcc_fake_robots` section of config/swarm.yaml)."""
+
+    num_agents: int = 8
+    speed: float = 4.0  # metres per second
+    noise_std: float = 0.05  # metres, on every reported pose
+    rate_hz: float = 30.0
+    seed: int = 0
+    stuck_ids: list[int] = field(default_factory=lambda: [-1])  # -1: none (an integer array needs an element)
+
+
 class FakeRobots(Node):
     def __init__(self) -> None:
         super().__init__("dcc_fake_robots")
-        self.declare_parameter("num_agents", 4)
-        self.declare_parameter("speed", 4.0)  # metres per second
-        self.declare_parameter("noise_std", 0.05)  # metres, on every reported pose
-        self.declare_parameter("rate_hz", 30.0)
-        self.declare_parameter("seed", 0)
-        self.declare_parameter("stuck_ids", [-1])
-        g = lambda name: self.get_parameter(name).value  # noqa: E731
-        self.n = int(g("num_agents"))
-        self.speed = float(g("speed"))
-        self.noise = float(g("noise_std"))
-        self.dt = 1.0 / float(g("rate_hz"))
-        self.stuck = {int(i) for i in g("stuck_ids") if int(i) >= 0}
-        self.rng = np.random.default_rng(int(g("seed")))
+        c = declare_config(self, FakeRobotsConfig)
+        self.n = c.num_agents
+        self.speed = c.speed
+        self.noise = c.noise_std
+        self.dt = 1.0 / c.rate_hz
+        self.stuck = {int(i) for i in c.stuck_ids if int(i) >= 0}
+        self.rng = np.random.default_rng(c.seed)
         self.pos: np.ndarray | None = None  # (n, 2) true metric positions
         self.goal: np.ndarray | None = None
         self.pose_pubs = [self.create_publisher(PoseStamped, robot_pose_topic(i), EVENT_QOS) for i in range(self.n)]

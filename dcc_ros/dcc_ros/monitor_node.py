@@ -24,6 +24,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
 from .auth import swarm_key, verify
+from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
 from .runtime import run_node
 from .topics import COMM_STATS_TOPIC, STATUS_TOPIC, reply_topic, request_topic
@@ -85,18 +86,24 @@ class BagRecorder:
         self.writer.close()
 
 
+@dataclass
+class MonitorConfig:
+    """The monitor's ROS parameters (defaults: the `dcc_monitor` section of config/swarm.yaml)."""
+
+    num_agents: int = 8
+    out_dir: str = ""  # empty: count and publish CommStats, write no files
+    bag_path: str = ""
+    bag_storage: str = "mcap"  # mcap (Jazzy's default) or sqlite3
+    best_effort: bool = False
+
+
 class MonitorNode(Node):
     def __init__(self) -> None:
         super().__init__("dcc_monitor")
-        self.declare_parameter("num_agents", 8)
-        self.declare_parameter("out_dir", "")
-        self.declare_parameter("bag_path", "")
-        self.declare_parameter("bag_storage", "mcap")  # mcap (Jazzy's default) or sqlite3
-        self.declare_parameter("best_effort", False)
-        n = int(self.get_parameter("num_agents").value)
-        out = str(self.get_parameter("out_dir").value)
-        self.out_dir = Path(out) if out else None
-        best_effort = bool(self.get_parameter("best_effort").value)
+        c = declare_config(self, MonitorConfig)
+        n = c.num_agents
+        self.out_dir = Path(c.out_dir) if c.out_dir else None
+        best_effort = c.best_effort
         if n < 1:
             raise ValueError(f"num_agents must be >= 1, got {n}")
         self.steps: dict[tuple[int, int], StepCounts] = {}
@@ -115,10 +122,10 @@ class MonitorNode(Node):
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self.steps_file = (self.out_dir / "comm_steps.jsonl").open("a", buffering=1)
-        bag = str(self.get_parameter("bag_path").value)
+        bag = c.bag_path
         topics = [(request_topic(i), "dcc_msgs/msg/Request") for i in range(n)]
         topics += [(reply_topic(i), "dcc_msgs/msg/Reply") for i in range(n)]
-        storage = str(self.get_parameter("bag_storage").value)
+        storage = c.bag_storage
         self.bag = (BagRecorder(Path(bag), topics + [(STATUS_TOPIC, "dcc_msgs/msg/EpisodeStatus")], storage)
                     if bag else None)
         qos = inbox_qos(best_effort)

@@ -34,6 +34,7 @@ from .codec import encode_observation
 from .drops import DropCounter
 from .geometry import cell_center, point_to_cell
 from .instance_source import load_instance
+from .params import declare_config
 from .qos import EVENT_QOS, INBOX_QOS, LATCHED_QOS
 from .runtime import run_node, spin_while
 from .topics import (
@@ -70,67 +71,72 @@ class EpisodeRecord:
     finished: bool = False  # false: the simulator was stopped mid-episode (the record ends at `steps`)
 
 
+@dataclass
+class SimConfig:
+    """The simulator's ROS parameters (defaults: the `dcc_sim` section of config/swarm.yaml)."""
+
+    test_set: str = ""
+    instance_file: str = ""  # .npz of (grid, starts, goals), e.g. dcc-swarm --map's
+    case: int = 0
+    map_size: int = 20
+    num_agents: int = 8
+    seed: int = 0
+    density: float = 0.3
+    max_steps: int = 0  # 0: the paper's limit for the map size
+    episodes: int = 1
+    step_deadline_s: float = 10.0
+    lost_after_steps: int = 2
+    start_timeout_s: float = 180.0  # dozens of agent processes take minutes to match
+    wait_for_peers: bool = True
+    resolution: float = 1.0
+    origin_x: float = 0.0  # metres: the map frame's point at cell (0, 0)'s corner
+    origin_y: float = 0.0
+    trace_path: str = ""
+    result_path: str = ""
+    instance_path: str = ""  # .npz of (grid, starts, goals), for renderers
+    # "grid": positions are the simulator's own; "robots": every agent's cell comes from its robot's
+    # geometry_msgs/PoseStamped on /agent_<i>/pose, mapped through the map's origin and resolution.
+    pose_source: str = "grid"
+    robot_deadline_s: float = 30.0
+    # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.shield).
+    shield: str = "none"
+    shield_stall_steps: int = DEFAULT_STALL_STEPS
+    shield_top_priority: bool = False
+    shield_rescue_after: int = DEFAULT_RESCUE_AFTER
+    shield_rescue_steps: int = DEFAULT_RESCUE_STEPS
+
+
 class SimNode(Node):
     def __init__(self) -> None:
         super().__init__("dcc_sim")
-        self.declare_parameter("test_set", "")
-        self.declare_parameter("instance_file", "")  # .npz of (grid, starts, goals), e.g. dcc-swarm --map's
-        self.declare_parameter("case", 0)
-        self.declare_parameter("map_size", 20)
-        self.declare_parameter("num_agents", 8)
-        self.declare_parameter("seed", 0)
-        self.declare_parameter("density", 0.3)
-        self.declare_parameter("max_steps", 0)  # 0: the paper's limit for the map size
-        self.declare_parameter("episodes", 1)
-        self.declare_parameter("step_deadline_s", 10.0)
-        self.declare_parameter("lost_after_steps", 2)
-        self.declare_parameter("start_timeout_s", 180.0)  # dozens of agent processes take minutes to match
-        self.declare_parameter("wait_for_peers", True)
-        self.declare_parameter("resolution", 1.0)
-        self.declare_parameter("origin_x", 0.0)  # metres: the map frame's point at cell (0, 0)'s corner
-        self.declare_parameter("origin_y", 0.0)
-        self.declare_parameter("trace_path", "")
-        self.declare_parameter("result_path", "")
-        self.declare_parameter("instance_path", "")  # .npz of (grid, starts, goals), for renderers
-        # "grid": positions are the simulator's own; "robots": every agent's cell comes from its robot's
-        # geometry_msgs/PoseStamped on /agent_<i>/pose, mapped through the map's origin and resolution.
-        self.declare_parameter("pose_source", "grid")
-        self.declare_parameter("robot_deadline_s", 30.0)
-        # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.shield).
-        self.declare_parameter("shield", "none")
-        self.declare_parameter("shield_stall_steps", DEFAULT_STALL_STEPS)
-        self.declare_parameter("shield_top_priority", False)
-        self.declare_parameter("shield_rescue_after", DEFAULT_RESCUE_AFTER)
-        self.declare_parameter("shield_rescue_steps", DEFAULT_RESCUE_STEPS)
-        p = lambda name: self.get_parameter(name).value  # noqa: E731
+        c = declare_config(self, SimConfig)
 
-        self.case = int(p("case"))
-        grid, starts, goals = load_instance(str(p("test_set")), self.case, int(p("map_size")), int(p("num_agents")),
-                                            int(p("seed")), float(p("density")), str(p("instance_file")))
-        max_steps = int(p("max_steps")) or None
+        self.case = c.case
+        grid, starts, goals = load_instance(c.test_set, self.case, c.map_size, c.num_agents, c.seed, c.density,
+                                            c.instance_file)
+        max_steps = c.max_steps or None
         self.instance = (grid, starts, goals)
-        if p("instance_path"):
-            np.savez_compressed(str(p("instance_path")), grid=grid, starts=starts, goals=goals)
+        if c.instance_path:
+            np.savez_compressed(c.instance_path, grid=grid, starts=starts, goals=goals)
         self.world = MAPFWorld(grid, starts, goals, max_steps=max_steps)
         self.n = self.world.num_agents
-        self.episodes_left = int(p("episodes"))
-        self.step_deadline = float(p("step_deadline_s"))
-        self.lost_after = int(p("lost_after_steps"))
-        self.start_timeout = float(p("start_timeout_s"))
-        self.wait_for_peers = bool(p("wait_for_peers"))
-        self.resolution = float(p("resolution"))
-        self.origin = (float(p("origin_x")), float(p("origin_y")))
-        self.trace = TraceWriter(str(p("trace_path")) or None)
-        self.result_path = Path(str(p("result_path"))) if p("result_path") else None
+        self.episodes_left = c.episodes
+        self.step_deadline = c.step_deadline_s
+        self.lost_after = c.lost_after_steps
+        self.start_timeout = c.start_timeout_s
+        self.wait_for_peers = c.wait_for_peers
+        self.resolution = c.resolution
+        self.origin = (c.origin_x, c.origin_y)
+        self.trace = TraceWriter(c.trace_path or None)
+        self.result_path = Path(c.result_path) if c.result_path else None
         self.drops = DropCounter(self.get_logger())
         self.key = swarm_key()
-        self.pose_source = str(p("pose_source"))
+        self.pose_source = c.pose_source
         if self.pose_source not in ("grid", "robots"):
             raise ValueError(f"pose_source must be 'grid' or 'robots', got {self.pose_source!r}")
-        self.robot_deadline = float(p("robot_deadline_s"))
-        self.shield_config = ShieldConfig(str(p("shield")), int(p("shield_stall_steps")),
-                                          bool(p("shield_top_priority")), int(p("shield_rescue_after")),
-                                          int(p("shield_rescue_steps")))
+        self.robot_deadline = c.robot_deadline_s
+        self.shield_config = ShieldConfig(c.shield, c.shield_stall_steps, c.shield_top_priority,
+                                          c.shield_rescue_after, c.shield_rescue_steps)
         self.shield = self.shield_config.make(grid, goals, self.world.goal_distances)
         self.robot_cells: dict[int, tuple[int, int]] = {}
         self.driving_since: float | None = None

@@ -37,6 +37,7 @@ import yaml
 from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
 from dcc_ros.auth import SWARM_KEY_ENV
+from dcc_ros.params import AGENTS, FAKE_ROBOTS, MONITOR, SIM, load_defaults
 from dcc_ros.progress import PROGRESS_MODES, EpisodeProgress
 from dcc_ros.runtime import EXECUTORS
 
@@ -123,12 +124,15 @@ class Child:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The flags; those that set a node parameter default to its value in the defaults file (config/swarm.yaml)."""
+    defaults = load_defaults()
+    sim, monitor, agents = defaults[SIM], defaults[MONITOR], defaults[AGENTS]
     ap = argparse.ArgumentParser(prog="dcc-swarm", description=__doc__.split("\n\n")[0])
     ap.add_argument("--policy", required=True, help="TorchScript policy (.pt) or authors' state_dict (.pth)")
     ap.add_argument("--test-set", help="test-set file (.pth or .pth.gz)")
-    ap.add_argument("--case", type=int, default=0, help="case index in --test-set")
-    ap.add_argument("--map-size", type=int, default=20, help="random instance: map side")
-    ap.add_argument("--agents", type=int, nargs="+", default=[8],
+    ap.add_argument("--case", type=int, default=sim["case"], help="case index in --test-set")
+    ap.add_argument("--map-size", type=int, default=sim["map_size"], help="random instance: map side")
+    ap.add_argument("--agents", type=int, nargs="+", default=[sim["num_agents"]],
                     help="random instance or --map: number of agents (several: one run each, in OUT/<N>agents)")
     ap.add_argument("--map", help="a MovingAI .map (with --scen: its first N agents; else random agents) or a "
                     "nav2 map_server YAML (with --cell-size; agents from --poses or random)")
@@ -136,33 +140,36 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cell-size", type=float, help="with a nav2 --map: metres per grid cell (a whole multiple of "
                     "the map's resolution)")
     ap.add_argument("--poses", help="with a nav2 --map: YAML list of {start: [x, y], goal: [x, y]} in metres")
-    ap.add_argument("--seed", type=int, default=0, help="random instance: seed")
-    ap.add_argument("--density", type=float, default=0.3, help="random instance: obstacle density")
+    ap.add_argument("--seed", type=int, default=sim["seed"], help="random instance: seed")
+    ap.add_argument("--density", type=float, default=sim["density"], help="random instance: obstacle density")
     ap.add_argument("--comm-mode", choices=COMM_MODES, default=None,
                     help="override the policy file's comm mode")
     ap.add_argument("--agents-per-process", type=int, default=1, help="agent nodes hosted by one process")
-    ap.add_argument("--episodes", type=int, default=1)
-    ap.add_argument("--max-steps", type=int, default=0, help="0: the paper's limit for the map size")
-    ap.add_argument("--step-deadline", type=float, default=10.0, help="simulator's per-step deadline (s)")
-    ap.add_argument("--wait-timeout", type=float, default=2.0, help="agents' bounded wait per round (s)")
-    ap.add_argument("--start-timeout", type=float, default=None,
-                    help="give up if peers are not matched (s; default: the simulator's start_timeout_s)")
-    ap.add_argument("--lost-after", type=int, default=2, help="missed steps before an agent is declared lost")
-    ap.add_argument("--inject-drop-rate", type=float, default=0.0,
+    ap.add_argument("--episodes", type=int, default=sim["episodes"])
+    ap.add_argument("--max-steps", type=int, default=sim["max_steps"], help="0: the paper's limit for the map size")
+    ap.add_argument("--step-deadline", type=float, default=sim["step_deadline_s"],
+                    help="simulator's per-step deadline (s)")
+    ap.add_argument("--wait-timeout", type=float, default=agents["request_timeout_s"],
+                    help="agents' bounded wait per round (s)")
+    ap.add_argument("--start-timeout", type=float, default=sim["start_timeout_s"],
+                    help="give up if peers are not matched (s)")
+    ap.add_argument("--lost-after", type=int, default=sim["lost_after_steps"],
+                    help="missed steps before an agent is declared lost")
+    ap.add_argument("--inject-drop-rate", type=float, default=agents["inject_drop_rate"],
                     help="fault injection: each agent drops this fraction of incoming requests and replies")
-    ap.add_argument("--inject-delay", type=float, default=0.0,
+    ap.add_argument("--inject-delay", type=float, default=agents["inject_delay_s"],
                     help="fault injection: each agent delays incoming requests and replies by this many seconds")
     ap.add_argument("--best-effort", action="store_true", help="best-effort QoS on the protocol topics")
     ap.add_argument("--bag", action="store_true", help="record the protocol topics to OUT/bag (rosbag2)")
-    ap.add_argument("--bag-storage", choices=["mcap", "sqlite3"], default="mcap",
+    ap.add_argument("--bag-storage", choices=["mcap", "sqlite3"], default=monitor["bag_storage"],
                     help="rosbag2 storage of --bag: mcap (Jazzy's default, Foxglove opens it) or sqlite3")
     ap.add_argument("--markers", action="store_true", help="agents publish visualization_msgs/MarkerArray")
     ap.add_argument("--respawn", action="store_true", help="restart agent processes that die")
-    ap.add_argument("--pose-source", choices=["grid", "robots"], default="grid",
+    ap.add_argument("--pose-source", choices=["grid", "robots"], default=sim["pose_source"],
                     help="robots: cells come from /agent_i/pose (geometry_msgs/PoseStamped) of real robots")
     ap.add_argument("--fake-robots", action="store_true",
                     help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
-    ap.add_argument("--shield", choices=list(SHIELDS), default="none",
+    ap.add_argument("--shield", choices=list(SHIELDS), default=sim["shield"],
                     help="the simulator's conflict rule: cs-pibt over the agents' Q values (default none)")
     ap.add_argument("--shield-stall-steps", type=int, default=DEFAULT_STALL_STEPS,
                     help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's order")
@@ -175,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="cs-pibt: steps of the expert's plan one rescue executes")
     ap.add_argument("--no-auth", action="store_true",
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
-    ap.add_argument("--executor", choices=list(EXECUTORS), default="events",
+    ap.add_argument("--executor", choices=list(EXECUTORS), default=sim["executor"],
                     help="rclpy executor of every node (events: the C++ EventsExecutor, cheaper per callback)")
     ap.add_argument("--shared-weights", action=argparse.BooleanOptionalAction, default=True,
                     help="agent processes map one copy of the policy weights (better use of the caches)")
@@ -221,33 +228,34 @@ def instance_size(args: argparse.Namespace, out: Path) -> int:
 
 
 def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]:
-    """ROS parameter files for each kind of node (ros2 conventions: `<node>: ros__parameters: ...`)."""
-    sim = {"test_set": str(Path(args.test_set).resolve()) if args.test_set else "", "case": args.case,
+    """ROS parameter files for each kind of node (ros2 conventions: `<node>: ros__parameters: ...`): the
+    defaults file's section of the node with this run's values over it."""
+    defaults = load_defaults()
+    sim = {**defaults[SIM],
+           "test_set": str(Path(args.test_set).resolve()) if args.test_set else "", "case": args.case,
            "map_size": args.map_size, "num_agents": n, "seed": args.seed, "density": args.density,
            "max_steps": args.max_steps, "episodes": args.episodes, "step_deadline_s": args.step_deadline,
-           "lost_after_steps": args.lost_after,
+           "lost_after_steps": args.lost_after, "start_timeout_s": args.start_timeout,
            "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
            "wait_for_peers": True, "pose_source": args.pose_source,
            "instance_file": getattr(args, "instance_file", ""), "resolution": getattr(args, "resolution", 1.0),
            "origin_x": getattr(args, "origin", (0.0, 0.0))[0], "origin_y": getattr(args, "origin", (0.0, 0.0))[1]}
-    if args.start_timeout is not None:  # else the simulator's own default, the one place it is set
-        sim["start_timeout_s"] = args.start_timeout
-    sim.update(shield=getattr(args, "shield", "none"),
-               shield_stall_steps=getattr(args, "shield_stall_steps", DEFAULT_STALL_STEPS),
-               shield_top_priority=getattr(args, "shield_top_priority", False),
-               shield_rescue_after=getattr(args, "shield_rescue_after", DEFAULT_RESCUE_AFTER),
-               shield_rescue_steps=getattr(args, "shield_rescue_steps", DEFAULT_RESCUE_STEPS))
-    monitor = {"num_agents": n, "out_dir": str(out), "bag_path": str(out / "bag") if args.bag else "",
-               "bag_storage": args.bag_storage,
+    sim.update(shield=args.shield, shield_stall_steps=args.shield_stall_steps,
+               shield_top_priority=args.shield_top_priority, shield_rescue_after=args.shield_rescue_after,
+               shield_rescue_steps=args.shield_rescue_steps)
+    monitor = {**defaults[MONITOR], "num_agents": n, "out_dir": str(out),
+               "bag_path": str(out / "bag") if args.bag else "", "bag_storage": args.bag_storage,
                "best_effort": args.best_effort}
-    agents = {"policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
+    agents = {**defaults[AGENTS],
+              "policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
               "best_effort": args.best_effort, "publish_markers": args.markers,
               "inject_drop_rate": args.inject_drop_rate, "inject_delay_s": args.inject_delay, "inject_seed": args.seed,
               "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots"}
-    # Pose noise of the simulated robots in proportion to the cell (0.05 m on 1 m cells).
-    robots = {"num_agents": n, "seed": args.seed, "noise_std": 0.05 * getattr(args, "resolution", 1.0)}
+    # Pose noise of the simulated robots in proportion to the cell (the default is for 1 m cells).
+    robots = {**defaults[FAKE_ROBOTS], "num_agents": n, "seed": args.seed,
+              "noise_std": defaults[FAKE_ROBOTS]["noise_std"] * getattr(args, "resolution", 1.0)}
     if args.shared_weights:
         agents["shared_weights_dir"] = str(out / "weights")
     for params in (sim, monitor, agents, robots):
