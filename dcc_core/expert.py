@@ -16,6 +16,9 @@ agent into the cell it vacates and rotations of three or more agents are legal.
   ``PIBTLabeler`` is the same step with PIBT's history, for labeling along a whole rollout.
 
 Internally a cell is a flat index ``x * width + y``; a configuration is a list of flat cells, one per agent.
+The building blocks are public for the planners built on them (``dcc_core.shield``, ``dcc_core.teacher``):
+``checked_instance``, ``FlatInstance`` (and its cached ``labeling_instance``), the ``PIBT`` step, and PIBT's
+priorities (``initial_priorities``, ``next_priorities``, ``priority_order``).
 """
 
 from __future__ import annotations
@@ -33,11 +36,18 @@ from dcc_core.grid import ACTIONS, STAY, distance_maps
 from dcc_core.world import instance_problem
 
 __all__ = [
+    "PIBT",
+    "FlatInstance",
     "PIBTLabeler",
     "SolverConfig",
+    "checked_instance",
     "expert_actions",
+    "initial_priorities",
+    "labeling_instance",
+    "next_priorities",
     "pibt_solve",
     "plan_actions",
+    "priority_order",
     "solve",
 ]
 
@@ -57,8 +67,8 @@ class SolverConfig:
 # Instance checks and the flat-index view shared by PIBT and LaCAM.
 
 
-def _checked(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray,
-             what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def checked_instance(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                     what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """int64 copies of a valid instance; ValueError naming the first problem otherwise."""
     grid = np.asarray(grid)
     positions = np.asarray(positions)
@@ -73,7 +83,7 @@ def _checked(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray,
     return grid, positions, goals
 
 
-class _Instance:
+class FlatInstance:
     """Flat-index tables: free neighbours of each cell (with the cell itself last) and per-agent distances."""
 
     def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray):
@@ -106,11 +116,11 @@ class _Instance:
 # PIBT: one step of all agents by priority inheritance.
 
 
-class _PIBT:
+class PIBT:
     """Configuration generator: the next configuration from ``config`` by PIBT, optionally with some
     agents' next cells fixed in advance (LaCAM's constraints)."""
 
-    def __init__(self, inst: _Instance, rng: random.Random | None, swap: bool = True):
+    def __init__(self, inst: FlatInstance, rng: random.Random | None, swap: bool = True):
         self.inst = inst
         self.rng = rng
         self.swap = swap
@@ -255,18 +265,18 @@ class _PIBT:
                 occ_next[u] = -1
 
 
-def _initial_priorities(inst: _Instance, config: list[int]) -> list[float]:
-    # PIBT's priorities without history: dist / free cells, in [0, 1), so the farthest agent goes first.
+def initial_priorities(inst: FlatInstance, config: list[int]) -> list[float]:
+    """PIBT's priorities without history: dist / free cells, in [0, 1), so the farthest agent goes first."""
     return [inst.dist[i][v] / max(inst.num_free, 1) for i, v in enumerate(config)]
 
 
-def _order(priorities: Sequence[float]) -> list[int]:
-    # Stable sort: among equal priorities the lower agent index goes first.
+def priority_order(priorities: Sequence[float]) -> list[int]:
+    """The agents, highest priority first; a stable sort, so among equal priorities the lower index goes first."""
     return sorted(range(len(priorities)), key=lambda i: -priorities[i])
 
 
-def _next_priorities(priorities: Sequence[float], config: list[int], goals: list[int]) -> list[float]:
-    # PIBT's rule: +1 per step away from the goal, back to the initial fraction once on it.
+def next_priorities(priorities: Sequence[float], config: list[int], goals: list[int]) -> list[float]:
+    """PIBT's rule: +1 per step away from the goal, back to the initial fraction once on it."""
     return [p - int(p) if v == g else p + 1.0 for p, v, g in zip(priorities, config, goals, strict=True)]
 
 
@@ -292,15 +302,15 @@ class _HighNode:
     tree: deque[_LowNode] = field(default_factory=lambda: deque([_LowNode()]))
 
 
-def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: float,
+def _lacam(inst: FlatInstance, starts: list[int], rng: random.Random, deadline: float,
            max_steps: int, max_iterations: int | None = None) -> list[list[int]] | None:
     """LaCAM's depth-first search; the plan (list of configurations) or None (none within
     ``max_steps`` found before ``deadline`` and within ``max_iterations``, or the search space is exhausted)."""
     goals = inst.goals
     n = len(starts)
-    pibt = _PIBT(inst, rng)
-    prio = _initial_priorities(inst, starts)
-    root = _HighNode(starts, None, 0, prio, _order(prio))
+    pibt = PIBT(inst, rng)
+    prio = initial_priorities(inst, starts)
+    root = _HighNode(starts, None, 0, prio, priority_order(prio))
     if starts == goals:
         return [starts]
     open_stack = [root]
@@ -334,8 +344,8 @@ def _lacam(inst: _Instance, starts: list[int], rng: random.Random, deadline: flo
         if seen is not None:
             open_stack.append(seen)  # known configuration: resume the search there (LaCAM)
             continue
-        prio = _next_priorities(high.priorities, nxt, goals)
-        node = _HighNode(nxt, high, high.depth + 1, prio, _order(prio))
+        prio = next_priorities(high.priorities, nxt, goals)
+        node = _HighNode(nxt, high, high.depth + 1, prio, priority_order(prio))
         if key == goal_key:
             plan: list[list[int]] = []
             walk: _HighNode | None = node
@@ -372,7 +382,7 @@ def solve(
     deadline = time.perf_counter() + time_limit_s
     if max_steps < 0:
         raise ValueError(f"max_steps must be >= 0, got {max_steps}")
-    grid, starts, goals = _checked(grid, starts, goals, "start")
+    grid, starts, goals = checked_instance(grid, starts, goals, "start")
     dist = distance_maps(grid, goals)
     # Agents in different connected components never meet: search each group on its own, which keeps
     # LaCAM's configuration space small and proves a hopeless group hopeless quickly.
@@ -381,7 +391,7 @@ def solve(
     plan = starts[None].copy()
     for label in np.unique(group_of):
         members = np.flatnonzero(group_of == label)
-        inst = _Instance(grid, goals[members], dist[members])
+        inst = FlatInstance(grid, goals[members], dist[members])
         rng = random.Random(config.seed)
         part = _lacam(inst, inst.flat(starts[members]), rng, deadline, max_steps, config.max_iterations)
         if part is None:
@@ -407,23 +417,23 @@ def pibt_solve(
     same return as ``solve``, None when that takes more than ``max_steps`` steps or ``time_limit_s``.
     ``seed=None`` breaks ties without chance; ``swap=True`` adds the swap technique."""
     deadline = time.perf_counter() + time_limit_s
-    grid, starts, goals = _checked(grid, starts, goals, "start")
-    inst = _Instance(grid, goals, distance_maps(grid, goals))
-    pibt = _PIBT(inst, random.Random(seed) if seed is not None else None, swap)
+    grid, starts, goals = checked_instance(grid, starts, goals, "start")
+    inst = FlatInstance(grid, goals, distance_maps(grid, goals))
+    pibt = PIBT(inst, random.Random(seed) if seed is not None else None, swap)
     config = inst.flat(starts)
-    priorities = _initial_priorities(inst, config)
+    priorities = initial_priorities(inst, config)
     plan = [config]
     while config != inst.goals:
         if len(plan) > max_steps or time.perf_counter() > deadline:
             return None
-        config = pibt.step(config, _order(priorities))
+        config = pibt.step(config, priority_order(priorities))
         assert config is not None  # without constraints PIBT always yields a configuration
-        priorities = _next_priorities(priorities, config, inst.goals)
+        priorities = next_priorities(priorities, config, inst.goals)
         plan.append(config)
     return inst.cells(plan)
 
 
-def _labeling_instance(grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None) -> _Instance:
+def labeling_instance(grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None) -> FlatInstance:
     """The flat tables of (grid, goals), cached: a labeler is called at every step of a rollout on the
     same map and goals, and building the tables costs ~20x one PIBT step. ``dist`` must be
     ``distance_maps(grid, goals)`` (it only saves the BFS on a cache miss)."""
@@ -433,21 +443,21 @@ def _labeling_instance(grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | N
     key = (grid.shape, grid.tobytes(), goals.tobytes())
     inst = _LABELING_CACHE.pop(key, None)
     if inst is None:
-        inst = _Instance(grid, goals, distance_maps(grid, goals) if dist is None else np.asarray(dist))
+        inst = FlatInstance(grid, goals, distance_maps(grid, goals) if dist is None else np.asarray(dist))
         if len(_LABELING_CACHE) >= _LABELING_CACHE_SIZE:
             _LABELING_CACHE.pop(next(iter(_LABELING_CACHE)))  # least recently used
     _LABELING_CACHE[key] = inst
     return inst
 
 
-_LABELING_CACHE: dict[tuple, _Instance] = {}
+_LABELING_CACHE: dict[tuple, FlatInstance] = {}
 _LABELING_CACHE_SIZE = 32
 
 
-def _pibt_actions(inst: _Instance, positions: np.ndarray, priorities: list[float],
+def _pibt_actions(inst: FlatInstance, positions: np.ndarray, priorities: list[float],
                   rng: random.Random | None) -> np.ndarray:
     config = inst.flat(positions)
-    nxt = _PIBT(inst, rng).step(config, _order(priorities))
+    nxt = PIBT(inst, rng).step(config, priority_order(priorities))
     assert nxt is not None  # without constraints PIBT always yields a configuration
     return plan_actions(inst.cells([config, nxt]))[0]
 
@@ -472,10 +482,10 @@ def expert_actions(
     cell and swap no pair, so the world applies all of them without a collision.
     ``dist`` = ``distance_maps(grid, goals)`` skips the BFS.
     """
-    grid, positions, goals = _checked(grid, positions, goals, "position")
-    inst = _labeling_instance(grid, goals, dist)
+    grid, positions, goals = checked_instance(grid, positions, goals, "position")
+    inst = labeling_instance(grid, goals, dist)
     if priorities is None:
-        prio = _initial_priorities(inst, inst.flat(positions))
+        prio = initial_priorities(inst, inst.flat(positions))
     else:
         prio = np.asarray(priorities, dtype=np.float64)
         if prio.shape != (len(goals),):
@@ -503,8 +513,8 @@ class PIBTLabeler:
 
     def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None, seed: int | None = 0,
                  stall_steps: int = 0):
-        self.grid, _, self.goals = _checked(grid, goals, goals, "goal")
-        self.inst = _labeling_instance(self.grid, self.goals, dist)
+        self.grid, _, self.goals = checked_instance(grid, goals, goals, "goal")
+        self.inst = labeling_instance(self.grid, self.goals, dist)
         self.rng = random.Random(seed) if seed is not None else None  # None: ties without chance
         self.priorities: list[float] | None = None
         self.stall_steps = stall_steps
@@ -512,13 +522,13 @@ class PIBTLabeler:
         self.config: list[int] = []
 
     def __call__(self, positions: np.ndarray) -> np.ndarray:
-        _, positions, _ = _checked(self.grid, positions, self.goals, "position")
+        _, positions, _ = checked_instance(self.grid, positions, self.goals, "position")
         config = self.inst.flat(positions)
         if self.priorities is None:
-            self.priorities = _initial_priorities(self.inst, config)
+            self.priorities = initial_priorities(self.inst, config)
             self.still = [0] * len(config)
         else:
-            self.priorities = _next_priorities(self.priorities, config, self.inst.goals)
+            self.priorities = next_priorities(self.priorities, config, self.inst.goals)
             self.still = [n + 1 if v == u else 0 for n, v, u in zip(self.still, config, self.config, strict=True)]
         self.config = config
         priorities = self.priorities

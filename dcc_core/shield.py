@@ -2,7 +2,7 @@
 
 Without a shield the world resolves a conflict the naive way: colliding movers stay where they are, so a
 policy that keeps proposing the same blocked move freezes. CS-PIBT replaces that rule: each step, PIBT
-(``dcc_core.expert._PIBT``, the expert's own) runs with every agent's candidate cells ordered by its Q
+(``dcc_core.expert.PIBT``, the expert's own) runs with every agent's candidate cells ordered by its Q
 values, best first, and PIBT's priorities (+1 per step off the goal, back to a fraction on it). The joint
 move it returns has no vertex and no swap conflict, agents in the way are pushed aside, and an agent keeps
 its top choice wherever that does not conflict with the others' moves.
@@ -36,14 +36,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from dcc_core.expert import (
-    _PIBT,
+    PIBT,
+    FlatInstance,
     SolverConfig,
-    _checked,
-    _initial_priorities,
-    _Instance,
-    _next_priorities,
-    _order,
+    checked_instance,
+    initial_priorities,
+    next_priorities,
     plan_actions,
+    priority_order,
     solve,
 )
 from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
@@ -67,7 +67,7 @@ DEFAULT_RESCUE_STEPS = 16
 DEFAULT_RESCUE_ITERATIONS = 4000
 
 
-def _preferences(inst: _Instance, config: list[int], q: np.ndarray, pinned: np.ndarray) -> list[list[int]]:
+def _preferences(inst: FlatInstance, config: list[int], q: np.ndarray, pinned: np.ndarray) -> list[list[int]]:
     """Each agent's candidate cells in its Q order (stable: ties by action order), moves into obstacles or
     off the map left out; a pinned agent's only candidate is its own cell."""
     width = inst.width
@@ -89,7 +89,7 @@ def _preferences(inst: _Instance, config: list[int], q: np.ndarray, pinned: np.n
     return prefs
 
 
-def _keep_top_choices(inst: _Instance, config: list[int], nxt: list[int], prefs: list[list[int] | None],
+def _keep_top_choices(inst: FlatInstance, config: list[int], nxt: list[int], prefs: list[list[int] | None],
                       order: Sequence[int]) -> None:
     """Give every agent with its own preferences its top choice wherever the others' moves leave it free.
 
@@ -115,14 +115,14 @@ def _keep_top_choices(inst: _Instance, config: list[int], nxt: list[int], prefs:
             changed = True
 
 
-def _actions(inst: _Instance, config: list[int], nxt: list[int]) -> np.ndarray:
+def _actions(inst: FlatInstance, config: list[int], nxt: list[int]) -> np.ndarray:
     delta = {int(dx * inst.width + dy): a for a, (dx, dy) in enumerate(ACTIONS)}
     return np.array([delta[u - v] for v, u in zip(config, nxt, strict=True)], dtype=np.int64)
 
 
-def _shield_step(inst: _Instance, pibt: _PIBT, config: list[int], q: np.ndarray, priorities: list[float],
+def _shield_step(inst: FlatInstance, pibt: PIBT, config: list[int], q: np.ndarray, priorities: list[float],
                  distance_order: np.ndarray, pinned: np.ndarray) -> np.ndarray:
-    order = _order(priorities)
+    order = priority_order(priorities)
     q_prefs = _preferences(inst, config, q, pinned)
     prefs: list[list[int] | None] = [None if distance_order[i] and not pinned[i] else p
                                      for i, p in enumerate(q_prefs)]
@@ -163,14 +163,14 @@ def cs_pibt(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray, q_values
     bool: these agents take PIBT's distance order (with the swap technique) instead of their Q order.
     ``pinned`` (n,) bool: these agents stay and cannot be pushed (an agent that sent no action).
     """
-    grid, positions, goals = _checked(grid, positions, goals, "position")
+    grid, positions, goals = checked_instance(grid, positions, goals, "position")
     n = len(positions)
     q = _checked_q(q_values, n)
     prio = np.asarray(priorities, dtype=np.float64)
     if prio.shape != (n,) or not np.isfinite(prio).all():
         raise ValueError(f"priorities must be {n} finite numbers, got shape {prio.shape}")
-    inst = _Instance(grid, goals, distance_maps(grid, goals))
-    return _shield_step(inst, _PIBT(inst, None), inst.flat(positions), q, prio.tolist(),
+    inst = FlatInstance(grid, goals, distance_maps(grid, goals))
+    return _shield_step(inst, PIBT(inst, None), inst.flat(positions), q, prio.tolist(),
                         _mask(distance_order, n, "distance_order"), _mask(pinned, n, "pinned"))
 
 
@@ -195,10 +195,10 @@ class CSPIBTShield:
         for name, value in (("rescue_steps", rescue_steps), ("rescue_iterations", rescue_iterations)):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
-        self.grid, _, self.goals = _checked(grid, goals, goals, "goal")
+        self.grid, _, self.goals = checked_instance(grid, goals, goals, "goal")
         dist = distance_maps(self.grid, self.goals) if dist is None else np.asarray(dist)
-        self.inst = _Instance(self.grid, self.goals, dist)
-        self.pibt = _PIBT(self.inst, None)
+        self.inst = FlatInstance(self.grid, self.goals, dist)
+        self.pibt = PIBT(self.inst, None)
         self.stall_steps = stall_steps
         self.top_priority = top_priority
         self.priorities: list[float] | None = None
@@ -218,21 +218,21 @@ class CSPIBTShield:
     def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
                  pinned: np.ndarray | None = None) -> np.ndarray:
         """Actions for this step. ``proposed`` (the agents' own actions) only feeds the ``changed`` count."""
-        _, positions, _ = _checked(self.grid, positions, self.goals, "position")
+        _, positions, _ = checked_instance(self.grid, positions, self.goals, "position")
         n = len(positions)
         q = _checked_q(q_values, n)
         config = self.inst.flat(positions)
         if self.priorities is None:
-            self.priorities = _initial_priorities(self.inst, config)
+            self.priorities = initial_priorities(self.inst, config)
         else:
-            self.priorities = _next_priorities(self.priorities, config, self.inst.goals)
+            self.priorities = next_priorities(self.priorities, config, self.inst.goals)
         dist = np.array([self.inst.dist[i][v] for i, v in enumerate(config)])
         self.history.append(dist)
         distance_order = np.zeros(n, dtype=bool)
         if self.stall_steps > 0 and len(self.history) > self.stall_steps:
             distance_order = (dist >= self.history[0]) & (dist > 0)
         if self.top_priority:
-            distance_order[_order(self.priorities)[0]] = True
+            distance_order[priority_order(self.priorities)[0]] = True
         pinned = _mask(pinned, n, "pinned")
         actions = self._rescue(positions, dist, pinned)
         if actions is None:

@@ -21,12 +21,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dcc_core.expert import (
-    _PIBT,
-    _initial_priorities,
-    _labeling_instance,
-    _next_priorities,
-    _order,
+    PIBT,
+    initial_priorities,
+    labeling_instance,
+    next_priorities,
     plan_actions,
+    priority_order,
     solve,
 )
 
@@ -44,15 +44,15 @@ class TeacherConfig:
 def _pibt_rollout(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray, dist: np.ndarray | None,
                   steps: int, seed: int) -> np.ndarray:
     """``steps`` steps of PIBT (swap technique, priorities from this configuration): (steps+1, n, 2)."""
-    inst = _labeling_instance(grid, goals, dist)
-    pibt = _PIBT(inst, random.Random(seed))
+    inst = labeling_instance(grid, goals, dist)
+    pibt = PIBT(inst, random.Random(seed))
     config = inst.flat(positions)
-    priorities = _initial_priorities(inst, config)
+    priorities = initial_priorities(inst, config)
     plan = [config]
     for _ in range(steps):
-        config = pibt.step(config, _order(priorities))
+        config = pibt.step(config, priority_order(priorities))
         assert config is not None  # without constraints PIBT always yields a configuration
-        priorities = _next_priorities(priorities, config, inst.goals)
+        priorities = next_priorities(priorities, config, inst.goals)
         plan.append(config)
     return inst.cells(plan)
 
