@@ -36,8 +36,9 @@ from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
 from dcc_core.protocol import COMM_MODES
 
-from .auth import sign, swarm_key, verify
-from .codec import MESSAGE_SIZE, AgentObservation, decode_observation, float_array, vector_of
+from . import wire
+from .auth import swarm_key
+from .codec import MESSAGE_SIZE, AgentObservation
 from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
@@ -54,7 +55,7 @@ from .topics import (
     request_topic,
 )
 
-EMPTY = np.zeros(0, dtype=np.float32)
+ProtocolMessage = wire.WireRequest | wire.WireReply
 
 
 class Phase(Enum):
@@ -84,10 +85,9 @@ class StepWork:
 
 @dataclass
 class Outbox:
-    """One round's publisher to one peer and the message reused for it (``publish`` copies it out)."""
+    """One round's publisher to one peer (it publishes bytes built by `wire`)."""
 
     publisher: rclpy.publisher.Publisher
-    message: Request | Reply
 
 
 @dataclass
@@ -138,7 +138,7 @@ class AgentNode(Node):
         self.hidden = torch.zeros(int(policy.hidden_size))
         self.episode_id: int | None = None
         self.work: StepWork | None = None
-        self.early: dict[tuple[int, int], list[Request | Reply]] = {}
+        self.early: dict[tuple[int, int], list[ProtocolMessage]] = {}
         # Per peer, created when first needed (or all at start-up, ``precreate_publishers``).
         self.request_out: dict[int, Outbox] = {}
         self.reply_out: dict[int, Outbox] = {}
@@ -147,14 +147,17 @@ class AgentNode(Node):
         self.action_pub = self.create_publisher(Action, action_topic(agent_id), WRITER_QOS)
         self.marker_pub = (self.create_publisher(MarkerArray, markers_topic(agent_id), LATCHED_QOS)
                            if self.publish_markers else None)
-        self.create_subscription(Observation, observation_topic(agent_id), self.on_observation, LATCHED_READER_QOS)
+        # Raw CDR on the per-step topics: `wire` decodes the few fields needed into numpy views, which costs a
+        # fraction of rclpy building a Python message field by field.
+        self.create_subscription(Observation, observation_topic(agent_id), self.on_observation, LATCHED_READER_QOS,
+                                 raw=True)
         if config.publish_goal_pose:
             self.goal_pub = self.create_publisher(PoseStamped, goal_pose_topic(agent_id), LATCHED_QOS)
             self.create_subscription(PoseArray, COMMANDED_TOPIC, self.on_commanded, LATCHED_QOS)
-        self.create_subscription(Request, request_topic(agent_id), lambda m: self.inject(m, self.on_request),
-                                 inbox_qos(self.best_effort))
-        self.create_subscription(Reply, reply_topic(agent_id), lambda m: self.inject(m, self.on_reply),
-                                 inbox_qos(self.best_effort))
+        self.create_subscription(Request, request_topic(agent_id), lambda d: self.inject(d, self.on_request_cdr),
+                                 inbox_qos(self.best_effort), raw=True)
+        self.create_subscription(Reply, reply_topic(agent_id), lambda d: self.inject(d, self.on_reply_cdr),
+                                 inbox_qos(self.best_effort), raw=True)
         self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
         self.inbox_readers = config.inbox_readers
         self.ready_timer = self.create_timer(0.2, self.check_ready)
@@ -164,8 +167,6 @@ class AgentNode(Node):
         self.wait_deadline: float | None = None
         self.wait_timer = self.create_timer(max(min(self.request_timeout, self.reply_timeout) / 4, 1e-3),
                                             self.on_wait_timeout)
-        # Outgoing messages are built once and refilled: publish copies them out synchronously.
-        self.action_msg = Action()
         self.one_hot = [torch.zeros(NUM_ACTIONS)] + [torch.eye(NUM_ACTIONS)[a].clone() for a in range(NUM_ACTIONS)]
 
     # --- publishers to neighbours, created when first needed ---------------------------------------
@@ -173,8 +174,7 @@ class AgentNode(Node):
                 peer: int) -> Outbox:
         box = table.get(peer)
         if box is None:
-            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort)),
-                                       msg_type(sender_id=self.agent_id, receiver_id=peer))
+            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort)))
         return box
 
     def ensure_peer_publishers(self, peers: range | list[int]) -> None:
@@ -184,7 +184,7 @@ class AgentNode(Node):
                 self._outbox(self.request_out, Request, request_topic, j)
                 self._outbox(self.reply_out, Reply, reply_topic, j)
 
-    def inject(self, msg: Request | Reply, handler) -> None:  # noqa: ANN001
+    def inject(self, msg: bytes, handler) -> None:  # noqa: ANN001
         """The transport's fault injector: drop or delay incoming protocol messages as configured."""
         if self.drop_rate and self.inject_rng.random() < self.drop_rate:
             self.injected += 1
@@ -214,15 +214,24 @@ class AgentNode(Node):
         self.get_logger().info(f"endpoints matched ({time.process_time():.2f} s of CPU so far)")
 
     # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
-    def on_observation(self, msg: Observation) -> None:
+    def _stamp(self) -> bytes:
+        """The encapsulation and Header (stamped now) that every message this agent sends starts with."""
+        return wire.header(*self.get_clock().now().seconds_nanoseconds())
+
+    def on_observation(self, data: bytes) -> None:
+        try:
+            msg = wire.decode_observation(data)
+        except wire.WireError as err:
+            self.drops.drop("malformed-observation", str(err))
+            return
         if msg.agent_id != self.agent_id:
             self.drops.drop("observation-for-other-agent", f"agent_id {msg.agent_id}")
             return
-        if not verify(self.key, "observation", msg):
+        if not wire.mac_ok(self.key, msg.signed, msg.mac):
             self.drops.drop("observation-bad-mac", f"episode {msg.episode_id} step {msg.step}")
             return
         try:
-            obs = decode_observation(msg)
+            obs = msg.observation()
         except ValueError as err:
             self.drops.drop("malformed-observation", str(err))
             return
@@ -250,28 +259,38 @@ class AgentNode(Node):
         neighbours = dict(zip(ids, map(tuple, obs.neighbor_offsets.tolist()), strict=True))
         self.work = StepWork(obs=obs, started=started, e=e, scope=scope, neighbours=neighbours)
         if neighbours:
-            stamp = self.get_clock().now().to_msg()
-            e_vec, empty = float_array(e.numpy()), float_array(EMPTY)
-            for j, (dx, dy) in neighbours.items():
+            head, e_vec = self._stamp(), wire.f32_bytes(e.numpy())
+            for j, (dx, dy) in neighbours.items():  # dx, dy: receiver - sender
                 box = self._outbox(self.request_out, Request, request_topic, j)
-                req = box.message
-                req.header.stamp = stamp
-                req.episode_id, req.step = obs.episode_id, obs.step
-                req.requested = j in scope
-                req.dx, req.dy = dx, dy  # receiver - sender
-                req.message = e_vec if req.requested else empty
-                sign(self.key, "request", req)
-                box.publisher.publish(req)
+                requested = j in scope
+                box.publisher.publish(wire.encode_request(head, self.key, obs.episode_id, obs.step, self.agent_id, j,
+                                                          requested, dx, dy, e_vec if requested else b""))
         self.wait_deadline = started + self.request_timeout
         for early in self.early.pop(key, []):
-            (self.on_request if isinstance(early, Request) else self.on_reply)(early)
+            (self.on_request if isinstance(early, wire.WireRequest) else self.on_reply)(early)
         self.early = {k: v for k, v in self.early.items() if k[0] == key[0] and k[1] > key[1]}
         self._advance()
 
     # --- message intake --------------------------------------------------------------------------------
-    def _admit(self, msg: Request | Reply, kind: str) -> StepWork | None:
+    def on_request_cdr(self, data: bytes) -> None:
+        try:
+            msg = wire.decode_request(data)
+        except wire.WireError as err:
+            self.drops.drop("malformed-request", str(err))
+            return
+        self.on_request(msg)
+
+    def on_reply_cdr(self, data: bytes) -> None:
+        try:
+            msg = wire.decode_reply(data)
+        except wire.WireError as err:
+            self.drops.drop("malformed-reply", str(err))
+            return
+        self.on_reply(msg)
+
+    def _admit(self, msg: ProtocolMessage, kind: str) -> StepWork | None:
         """The current step's work if `msg` belongs to it; buffers early messages; drops the rest."""
-        if not verify(self.key, kind, msg):
+        if not wire.mac_ok(self.key, msg.signed, msg.mac):
             self.drops.drop(f"{kind}-bad-mac", f"claims sender {msg.sender_id}, episode {msg.episode_id}")
             return None
         if msg.receiver_id != self.agent_id:
@@ -303,13 +322,13 @@ class AgentNode(Node):
         return work
 
     @staticmethod
-    def _valid_vector(msg: Request | Reply) -> np.ndarray | None:
-        vec = vector_of(msg.message)
+    def _valid_vector(msg: ProtocolMessage) -> np.ndarray | None:
+        vec = msg.message
         if vec.size != MESSAGE_SIZE or not np.isfinite(vec).all():
             return None
         return vec
 
-    def on_request(self, msg: Request) -> None:
+    def on_request(self, msg: wire.WireRequest) -> None:
         work = self._admit(msg, "request")
         if work is None:
             return
@@ -331,7 +350,7 @@ class AgentNode(Node):
         work.heard.add(msg.sender_id)
         self._advance()
 
-    def on_reply(self, msg: Reply) -> None:
+    def on_reply(self, msg: wire.WireReply) -> None:
         work = self._admit(msg, "reply")
         if work is None:
             return
@@ -382,17 +401,12 @@ class AgentNode(Node):
         work.e1 = self.policy.answer(work.e, self._stack(work.requests, requesters),
                                      self._offsets_to(work, requesters))
         if requesters:
-            stamp = self.get_clock().now().to_msg()
-            e1_vec = float_array(work.e1.numpy())
+            head, e1_vec = self._stamp(), wire.f32_bytes(work.e1.numpy())
             for j in requesters:
                 box = self._outbox(self.reply_out, Reply, reply_topic, j)
-                rep = box.message
-                rep.header.stamp = stamp
-                rep.episode_id, rep.step = work.obs.episode_id, work.obs.step
-                rep.dx, rep.dy = work.neighbours[j]  # receiver - sender
-                rep.message = e1_vec
-                sign(self.key, "reply", rep)
-                box.publisher.publish(rep)
+                dx, dy = work.neighbours[j]  # receiver - sender
+                box.publisher.publish(wire.encode_reply(head, self.key, work.obs.episode_id, work.obs.step,
+                                                        self.agent_id, j, dx, dy, e1_vec))
         self.wait_deadline = time.monotonic() + self.reply_timeout
         work.phase = Phase.REPLIES
         return True
@@ -411,16 +425,9 @@ class AgentNode(Node):
         work.phase = Phase.DONE
         self.hidden = hidden_next
         self.last_done_step = work.obs.step
-        out = self.action_msg
-        out.header.stamp = self.get_clock().now().to_msg()
-        out.episode_id, out.step, out.agent_id = work.obs.episode_id, work.obs.step, self.agent_id
-        out.action = int(action)
-        out.q_values = float_array(q.numpy())
-        out.requested_ids = work.scope
-        out.timed_out_ids = sorted(work.timed_out)
-        out.compute_ms = float((time.monotonic() - work.started) * 1e3)
-        sign(self.key, "action", out)
-        self.action_pub.publish(out)
+        self.action_pub.publish(wire.encode_action(
+            self._stamp(), self.key, work.obs.episode_id, work.obs.step, self.agent_id, int(action),
+            wire.f32_bytes(q.numpy()), work.scope, sorted(work.timed_out), (time.monotonic() - work.started) * 1e3))
         if self.marker_pub is not None:
             self.marker_pub.publish(self._markers(work))
 
@@ -523,13 +530,18 @@ def main(argv: list[str] | None = None) -> int:
         # Forked from a warm parent (dcc-swarm --spawn fork): the policy is loaded and warmed up already.
         zygote = sys.modules.get("dcc_ros.zygote")
         policy = zygote.preloaded_policy(policy_path, str(g("shared_weights_dir").value)) if zygote else None
-        if policy is None:
+        replay = None
+        if policy_path.endswith(".jsonl"):  # a recorded trace: the messaging floor, no policy (dcc_ros.floor)
+            from .floor import replay_policies
+
+            policy = replay = replay_policies(policy_path, ids)
+        elif policy is None:
             policy = load_any_policy(policy_path)
             if str(g("shared_weights_dir").value):
                 policy.share_weights(str(g("shared_weights_dir").value))
             warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
         for i in ids:
-            node = AgentNode(i, policy, config)
+            node = AgentNode(i, replay[i] if replay else policy, config)
             nodes.append(node)
             executor.add_node(node)
         num_agents = int(g("num_agents").value)

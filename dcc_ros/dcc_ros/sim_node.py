@@ -29,8 +29,8 @@ from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, fov_neighbours
 
-from .auth import sign, swarm_key, verify
-from .codec import encode_observation
+from . import wire
+from .auth import swarm_key
 from .drops import DropCounter
 from .geometry import cell_center, point_to_cell
 from .instance_source import load_instance
@@ -154,12 +154,13 @@ class SimNode(Node):
         self.ready: set[int] = set()
         for i in range(self.n):
             self.create_subscription(Bool, ready_topic(i), lambda m, i=i: m.data and self.ready.add(i), LATCHED_QOS)
-        self.action_subs = [self.create_subscription(Action, action_topic(i), lambda m, i=i: self.on_action(i, m),
-                                                     INBOX_QOS) for i in range(self.n)]
+        # Observations and actions go as raw CDR (`wire`): rclpy's Python messages cost more than the step.
+        self.action_subs = [self.create_subscription(Action, action_topic(i), lambda d, i=i: self.on_action(i, d),
+                                                     INBOX_QOS, raw=True) for i in range(self.n)]
 
         self.episode_id = 0
         self.record: EpisodeRecord | None = None
-        self.actions: dict[int, Action] = {}
+        self.actions: dict[int, wire.WireAction] = {}
         self.missed_in_a_row = np.zeros(self.n, dtype=np.int64)
         self.lost: set[int] = set()
         self.step_started = 0.0
@@ -243,12 +244,12 @@ class SimNode(Node):
         neighbours = fov_neighbours(w.positions)
         self.actions = {}
         self.step_started = time.monotonic()
+        head, lost = wire.header(*self.get_clock().now().seconds_nanoseconds()), sorted(self.lost)
         for i in range(self.n):
             ids, offsets = neighbours[i]
-            msg = encode_observation(self.episode_id, w.t, i, obs[i], w.positions[i], w.goals[i],
-                                     int(w.last_actions[i]), ids, offsets, self.lost)
-            sign(self.key, "observation", msg)
-            self.obs_pubs[i].publish(msg)
+            self.obs_pubs[i].publish(wire.encode_observation(head, self.key, self.episode_id, w.t, i, obs[i],
+                                                             w.positions[i], w.goals[i], int(w.last_actions[i]),
+                                                             ids, offsets, lost))
         self.poses_pub.publish(self._pose_array(w.positions))
         # Step 0 gets a longer deadline: the first messages on fresh endpoints travel slower.
         first = w.t == 0
@@ -256,10 +257,15 @@ class SimNode(Node):
         self.deadline_timer.timer_period_ns = int(self.step_deadline * (3.0 if first else 1.0) * 1e9)
         self.deadline_timer.reset()
 
-    def on_action(self, agent: int, msg: Action) -> None:
+    def on_action(self, agent: int, data: bytes) -> None:
         if self.record is None or self.finished:
             return
-        if not verify(self.key, "action", msg):
+        try:
+            msg = wire.decode_action(data)
+        except wire.WireError as err:
+            self.drops.drop("malformed-action", f"on agent {agent}'s topic: {err}")
+            return
+        if not wire.mac_ok(self.key, msg.signed, msg.mac):
             self.drops.drop("action-bad-mac", f"on agent {agent}'s topic")
             return
         if msg.agent_id != agent:

@@ -71,7 +71,8 @@ def main(role: str, arg: str = "", timeout_s: float = 60.0) -> int:
                     "Request": node.create_publisher(Request, request_topic(agent), WRITER_QOS),
                     "Reply": node.create_publisher(Reply, reply_topic(agent), WRITER_QOS)}
             rng = np.random.default_rng(1)
-            payloads = {n: [b"", wire.ENCAPSULATION, encoded(n)[:37], encoded(n)[:-5],
+            # No empty buffer: Fast DDS never delivers a 0-byte sample, and a reliable writer stalls behind it.
+            payloads = {n: [wire.ENCAPSULATION, encoded(n)[:37], encoded(n)[:-5],
                             wire.ENCAPSULATION + rng.integers(0, 256, 300, dtype=np.uint8).tobytes()]
                         for n in pubs}
         if not wait_matched(node, list(pubs.values()), deadline):
