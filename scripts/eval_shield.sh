@@ -4,14 +4,15 @@
 # (.json, .md, .png) under OUT, then OUT/report.md (scripts/shield_report.py: beside PIBT, the expert and the paper).
 #   scripts/eval_shield.sh POLICY OUT             all 200 cases of the 40x40 sets, comm modes dcc and none
 #   scripts/eval_shield.sh --k-table POLICY OUT   the stall rule's K on the validation sets (data/validation)
+#   scripts/eval_shield.sh --r-table POLICY OUT   the rescue's R (--shield-rescue-after) on the same sets
 # Environment: SIZE (40 or 80), AGENTS (default: 4 8 16 32 64 at 40x40, 4 8 16 32 at 80x80), MODES ("dcc none"),
 # SHIELDS ("none cs-pibt"), CASES (200), WORKERS (2), KS (the K table's values, "0 2 4 8 16"; "8top" adds
-# --shield-top-priority), K_SETS (the K table's validation sets and cases).
+# --shield-top-priority), RS (the R table's values, "0 12 24 48"), K_SETS (both tables' validation sets and cases).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-KTABLE=0
-if [ "${1:-}" = --k-table ]; then KTABLE=1; shift; fi
-[ $# -eq 2 ] || { echo "usage: scripts/eval_shield.sh [--k-table] POLICY OUT" >&2; exit 2; }
+TABLE=
+case "${1:-}" in --k-table | --r-table) TABLE=${1#--}; shift ;; esac
+[ $# -eq 2 ] || { echo "usage: scripts/eval_shield.sh [--k-table|--r-table] POLICY OUT" >&2; exit 2; }
 POLICY=$1 OUT=$2
 [ -f "$POLICY" ] || { echo "eval_shield: policy $POLICY does not exist" >&2; exit 2; }
 WORKERS=${WORKERS:-2}
@@ -26,15 +27,23 @@ run() {  # NAME CASES TEST_SET dcc-eval-args...
   echo "$name, $cases cases, $(( $(date +%s) - start )) s: $(tail -n 1 "$OUT/$name.log")"
 }
 
-if [ "$KTABLE" -eq 1 ]; then
-  K_SETS=${K_SETS:-"seed12/40length_64agents:50 seed11/40length_32agents:100"}
+K_SETS=${K_SETS:-"seed12/40length_64agents:50 seed11/40length_32agents:100"}
+if [ "$TABLE" = r-table ]; then
+  for r in ${RS:-0 12 24 48}; do
+    for entry in $K_SETS; do
+      set=${entry%%:*} cases=${entry##*:}
+      run "r${r}_$(basename "$set" | sed 's/40length_//')" "$cases" "$ROOT/data/validation/${set}_0.3density.pth.gz" \
+        --comm-mode dcc --shield cs-pibt --shield-rescue-after "$r"
+    done
+  done
+elif [ "$TABLE" = k-table ]; then
   for k in ${KS:-0 2 4 8 16}; do
     extra=()
     [ "${k%top}" != "$k" ] && extra=(--shield-top-priority)
     for entry in $K_SETS; do
       set=${entry%%:*} cases=${entry##*:}
       run "k${k}_$(basename "$set" | sed 's/40length_//')" "$cases" "$ROOT/data/validation/${set}_0.3density.pth.gz" \
-        --comm-mode dcc --shield cs-pibt --shield-stall-steps "${k%top}" "${extra[@]}"
+        --comm-mode dcc --shield cs-pibt --shield-stall-steps "${k%top}" --shield-rescue-after 0 "${extra[@]}"
     done
   done
 else

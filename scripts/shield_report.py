@@ -24,7 +24,9 @@ def label(record: dict) -> str:
     if shield == "none":
         return f"{record['comm_mode']}, unshielded"
     top = ", top priority" if record.get("shield_top_priority") else ""
-    return f"{record['comm_mode']}, {shield} (K={record.get('shield_stall_steps')}{top})"
+    rescue = record.get("shield_rescue_after", 0)
+    rescue = f", rescue after {rescue}" if rescue else ", no rescue"
+    return f"{record['comm_mode']}, {shield} (K={record.get('shield_stall_steps')}{top}{rescue})"
 
 
 def main(out: Path) -> int:
@@ -36,7 +38,8 @@ def main(out: Path) -> int:
     for size in sorted({r["map_size"] for r in records}):
         rows = [r for r in records if r["map_size"] == size]
         agents = sorted({r["num_agents"] for r in rows})
-        print(f"\n{size}x{size}: success / average steps / requests (shield changes per episode)\n")
+        print(f"\n{size}x{size}: success / average steps / requests (per episode: actions the shield changed, "
+              "steps from rescue plans)\n")
         print("| run | cases | " + " | ".join(str(n) for n in agents) + " |")
         print("|---|---|" + "---|" * len(agents))
         by_label: dict[str, dict[int, dict]] = {}
@@ -50,7 +53,8 @@ def main(out: Path) -> int:
                 if c is None:
                     text.append("-")
                     continue
-                changes = f" ({c['avg_shield_changes']:.0f})" if c.get("shield", "none") != "none" else ""
+                changes = (f" ({c['avg_shield_changes']:.0f}, {c.get('avg_shield_rescued_steps', 0.0):.1f})"
+                           if c.get("shield", "none") != "none" else "")
                 text.append(f"{c['success_rate']:.3f} / {c['avg_steps']:.1f} / {c['avg_requests']:.1f}{changes}")
             print(f"| {name} | {'/'.join(map(str, cases))} | " + " | ".join(text) + " |")
         paper = PAPER_DCC.get(size, {})
