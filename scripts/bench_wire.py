@@ -35,8 +35,9 @@ def inputs(k: int) -> dict:
 
 
 def step_rclpy(x: dict, obs_cdr: bytes) -> None:
-    obs = decode_observation(deserialize_message(obs_cdr, Observation))
-    assert verify(KEY, "observation", deserialize_message(obs_cdr, Observation))
+    msg = deserialize_message(obs_cdr, Observation)
+    assert verify(KEY, "observation", msg)
+    obs = decode_observation(msg)
     vec = float_array(x["e"])
     out = []
     for j, (dx, dy) in zip(obs.neighbor_ids.tolist(), obs.neighbor_offsets.tolist(), strict=True):

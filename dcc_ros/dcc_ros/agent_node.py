@@ -216,7 +216,8 @@ class AgentNode(Node):
     # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
     def _stamp(self) -> bytes:
         """The encapsulation and Header (stamped now) that every message this agent sends starts with."""
-        return wire.header(*self.get_clock().now().seconds_nanoseconds())
+        # The system clock, as the node's ROS clock is here (agents never use sim time), at a fraction of its cost.
+        return wire.header(*divmod(time.time_ns(), 1_000_000_000))
 
     def on_observation(self, data: bytes) -> None:
         try:

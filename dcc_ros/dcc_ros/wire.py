@@ -259,25 +259,27 @@ class WireObservation:
         fov = np.frombuffer(self.fov, dtype=np.uint8)
         if fov.size != FOV_LEN:
             raise ValueError(f"fov has {fov.size} values, expected {FOV_LEN}")
-        if fov.max(initial=0) > 1:
+        if fov.max() > 1:
             raise ValueError("fov holds values other than 0/1")
-        ids = self.neighbor_ids.astype(np.int64)
-        dx, dy = self.neighbor_dx.astype(np.int64), self.neighbor_dy.astype(np.int64)
-        if not (len(ids) == len(dx) == len(dy)):
+        k = len(self.neighbor_ids)
+        if not (k == len(self.neighbor_dx) == len(self.neighbor_dy)):
             raise ValueError("neighbor_ids/dx/dy lengths differ")
-        if len(ids) and (np.abs(dx).max() > FOV_RADIUS or np.abs(dy).max() > FOV_RADIUS):
-            raise ValueError("a neighbour offset lies outside the field of view")
-        if len(ids) > 1 and np.any(np.diff(ids) <= 0):
-            raise ValueError("neighbor_ids are not strictly ascending")
+        if k:
+            ids = self.neighbor_ids.astype(np.int64)
+            offsets = np.stack([self.neighbor_dx, self.neighbor_dy], axis=1).astype(np.int64)
+            if np.abs(offsets).max() > FOV_RADIUS:
+                raise ValueError("a neighbour offset lies outside the field of view")
+            if k > 1 and np.any(np.diff(ids) <= 0):
+                raise ValueError("neighbor_ids are not strictly ascending")
+        else:  # most agent-steps: nobody in view
+            ids, offsets = np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
         cx, cy, gx, gy, previous = self.cells
         if not -1 <= previous <= 4:
             raise ValueError(f"previous_action {previous} out of range")
         return AgentObservation(
             episode_id=self.episode_id, step=self.step, agent_id=self.agent_id,
             fov=fov.reshape(OBS_SHAPE).astype(np.float32), cell=(cx, cy), goal=(gx, gy), previous_action=previous,
-            neighbor_ids=ids,
-            neighbor_offsets=np.stack([dx, dy], axis=1) if len(ids) else np.zeros((0, 2), np.int64),
-            lost_ids=frozenset(self.lost_ids.tolist()))
+            neighbor_ids=ids, neighbor_offsets=offsets, lost_ids=frozenset(self.lost_ids.tolist()))
 
 
 def decode_observation(data: bytes) -> WireObservation:
