@@ -112,7 +112,10 @@ class AgentConfig:
 
 class AgentNode(Node):
     def __init__(self, agent_id: int, policy, config: AgentConfig) -> None:  # noqa: ANN001
-        super().__init__(f"dcc_agent_{agent_id}", namespace=f"agent_{agent_id}", start_parameter_services=False)
+        # No parameter services and no /rosout writer (the log goes to the console): every endpoint of every
+        # agent process is one more for discovery to announce and match across the swarm.
+        super().__init__(f"dcc_agent_{agent_id}", namespace=f"agent_{agent_id}", start_parameter_services=False,
+                         enable_rosout=False)
         self.agent_id = agent_id
         self.num_agents = config.num_agents
         if self.num_agents and not 0 <= agent_id < self.num_agents:
@@ -510,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     # One thread and deterministic kernels: bit-identical to the in-process per-agent rollout.
     configure_determinism(1)
     torch.set_grad_enabled(False)
-    host = rclpy.create_node("dcc_agent_host", start_parameter_services=False)
+    host = rclpy.create_node("dcc_agent_host", start_parameter_services=False, enable_rosout=False)
     # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
     host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
     host.declare_parameter("policy", "")

@@ -34,6 +34,10 @@ def _preload_from_env() -> None:
     spec = os.environ.get(ZYGOTE_ENV)
     if not spec:
         return
+    # Every forked child first runs the launcher's main module again (multiprocessing's `prepare`): `dcc-swarm`'s
+    # script imports `dcc_ros.swarm`, whose imports (the shield, the expert planner, yaml) cost a child 0.12 s
+    # of CPU unless they are here already.
+    import dcc_ros.swarm  # noqa: F401
     try:
         import torch  # noqa: F401 - imported here, once, for every child
 
