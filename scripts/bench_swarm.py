@@ -191,6 +191,10 @@ def _rollout(policy, world, hidden, mode: str) -> tuple[list[float], float]:  # 
     return times, policy_cpu
 
 
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def median_of(runs: list[dict], key: str) -> float | None:
     values = [r[key] for r in runs if r.get(key) is not None]
     return round(statistics.median(values), 3) if values else None
@@ -253,7 +257,7 @@ def main() -> int:
                             runs[tree].append(run_swarm(args.policy, test_set, *setting, Path(tmp) / "swarm",
                                                         trees[tree], discovery, spawn,
                                                         keep_trace=recorded if k == 0 else None))
-                        if args.floor:  # the same messages without the policy, right after the real run
+                        if args.floor and tree == "this tree":  # the same messages without the policy, right after
                             with tempfile.TemporaryDirectory() as tmp:
                                 floors[tree].append(run_swarm(recorded, test_set, *setting, Path(tmp) / "swarm",
                                                               trees[tree], discovery, spawn,
@@ -299,7 +303,7 @@ def main() -> int:
                      f"| {r['bytes_per_step']} | {r['timeouts']} "
                      f"| {' / '.join(str(r['cpu_ms_per_step'].get(k, '-')) for k in ('agents', 'sim', 'monitor'))} "
                      f"| {r['agents_cpu_ms_per_agent_step']} | {r['in_process_policy_cpu_ms_per_agent_step']} "
-                     f"| {r['cpu_ratio']} | {r.get('floor_step_ms_median', '-')} / {r.get('floor_step_ms_p95', '-')} "
+                     f"| {r['cpu_ratio']} | {_ms(r.get('floor_step_ms_median'))} / {_ms(r.get('floor_step_ms_p95'))} "
                      f"| {r.get('floor_agents_cpu_ms_per_agent_step', '-')} | {r.get('ratio_to_floor', '-')} |")
     table = "\n".join(lines)
     print(table)
