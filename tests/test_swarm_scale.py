@@ -252,3 +252,18 @@ def test_killed_agent_at_64_processes_is_respawned_and_rejoins(
     trace = read_trace(out / "trace.jsonl")
     assert any(rec["actions"][3] != 4 for rec in trace[killed_at + 2:]), "the respawned agent acts again"
     no_wait_past_the_bound(out)
+
+
+def test_discovery_server_runs_with_the_large_swarm_profile(lively_policy: Path, four_agents: Path,
+                                                            ros_env: dict[str, str], tmp_path: Path) -> None:
+    # Above 32 agents every participant takes the UDP-only profile; the discovery server takes its own profile of
+    # the same file by flag (4 MiB socket buffers) and must still be a server that the swarm discovers through.
+    from dcc_ros.swarm import UDP_PROFILE
+
+    env = dict(ros_env, FASTRTPS_DEFAULT_PROFILES_FILE=str(UDP_PROFILE))
+    done = run_swarm(lively_policy, four_agents, tmp_path / "o", env, "--discovery", "server", "--max-steps", "6")
+    assert done.returncode == 0, done.stdout + done.stderr
+    server_log = (tmp_path / "o" / "logs" / "discovery_server.log").read_text()
+    assert "Participant Type:   SERVER" in server_log, server_log
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["discovery"] == "server" and summary["steps"] == 6 and summary["timeouts"] == 0

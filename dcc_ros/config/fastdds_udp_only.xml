@@ -2,24 +2,57 @@
 <!-- Fast DDS profile for large swarms on one host: UDPv4 only (no shared-memory transport).
      With many participants the SHM transport's port lock files collide ("Failed init_port ...
      open_and_lock_file failed") and some participants never match; UDP on loopback does not.
-     dcc-swarm sets FASTRTPS_DEFAULT_PROFILES_FILE to this file above 32 agents processes.
+     dcc-swarm sets FASTRTPS_DEFAULT_PROFILES_FILE to this file above 32 agents processes; the discovery server
+     it starts reads it too.
      mutation_tries: a participant takes the first free metatraffic port of its domain, trying at most this many;
-     Fast DDS's default (100) leaves the 101st participant on a host without one (it never matches). -->
+     Fast DDS's default (100) leaves the 101st participant on a host without one (it never matches).
+     Socket buffers of 4 MiB (Linux caps them at net.core.rmem_max / wmem_max): with the default 208 KiB the
+     discovery server's receive queue stands full while 100+ participants announce their endpoints, and what
+     overflows waits for the next resend.
+     clientAnnouncementPeriod: a discovery-server client announces itself every 450 ms by default until the
+     server answers; 100 ms, so a client that started while the server was busy is not left waiting. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
       <transport_id>dcc_udp</transport_id>
       <type>UDPv4</type>
+      <sendBufferSize>4194304</sendBufferSize>
+      <receiveBufferSize>4194304</receiveBufferSize>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="dcc_udp_participant" is_default_profile="true">
     <rtps>
+      <sendSocketBufferSize>4194304</sendSocketBufferSize>
+      <listenSocketBufferSize>4194304</listenSocketBufferSize>
       <userTransports>
         <transport_id>dcc_udp</transport_id>
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
       <builtin>
+        <discovery_config>
+          <clientAnnouncementPeriod>
+            <sec>0</sec>
+            <nanosec>100000000</nanosec>
+          </clientAnnouncementPeriod>
+        </discovery_config>
         <mutation_tries>1000</mutation_tries>
+      </builtin>
+    </rtps>
+  </participant>
+  <!-- The discovery server dcc-swarm starts (fast-discovery-server -x dcc_discovery_server@THIS_FILE): the same
+       transport and buffers; its id, address and port come from its flags. -->
+  <participant profile_name="dcc_discovery_server">
+    <rtps>
+      <sendSocketBufferSize>4194304</sendSocketBufferSize>
+      <listenSocketBufferSize>4194304</listenSocketBufferSize>
+      <userTransports>
+        <transport_id>dcc_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+      <builtin>
+        <discovery_config>
+          <discoveryProtocol>SERVER</discoveryProtocol>
+        </discovery_config>
       </builtin>
     </rtps>
   </participant>

@@ -47,6 +47,9 @@ PR_SET_PDEATHSIG = 1
 SERVER_ABOVE = 16
 DISCOVERY_ENV = "ROS_DISCOVERY_SERVER"
 SUPER_CLIENT_ENV = "ROS_SUPER_CLIENT"
+# Fast DDS profile of swarms above 32 agents on one host (UDP only, large socket buffers), and its discovery server's.
+UDP_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_udp_only.xml"
+SERVER_PROFILE = "dcc_discovery_server"
 
 
 def _die_with_parent() -> None:
@@ -637,8 +640,11 @@ def run(args: argparse.Namespace) -> int:
         env.pop(DISCOVERY_ENV, None)
     if n > 32 and "FASTRTPS_DEFAULT_PROFILES_FILE" not in env:
         # Many participants on one host: UDP only (the SHM transport's port locks collide, see the profile).
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(__file__).resolve().parents[1] / "config"
-                                                   / "fastdds_udp_only.xml")
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(UDP_PROFILE)
+    if server_argv is not None and env.get("FASTRTPS_DEFAULT_PROFILES_FILE") == str(UDP_PROFILE):
+        # The discovery server reads no profile from the environment: it takes its own, in the same file, by flag
+        # (above all its socket buffers: it receives every participant's announcements).
+        server_argv += ["-x", f"{SERVER_PROFILE}@{UDP_PROFILE}"]
     if args.no_auth:
         env.pop(SWARM_KEY_ENV, None)
     elif not env.get(SWARM_KEY_ENV):
