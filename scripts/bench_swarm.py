@@ -105,7 +105,19 @@ def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_proce
            "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
            "--executor", executor, "--shared-weights" if shared == "on" else "--no-shared-weights",
            "--discovery", discovery, "--spawn", spawn, "--episodes", str(episodes),
-           "--out", str(out), "--quiet", "--start-timeout", "300"] + (["--best-effort"] if qos == "best-effort" else [])
+           "--out", str(out), "--quiet", "--start-timeout", "180"] + (["--best-effort"] if qos == "best-effort" else [])
+    for attempt in range(2):  # a start that never matched on the shared machine is tried once more
+        try:
+            return _run_swarm_once(cmd, out, env, keep_trace)
+        except RuntimeError as err:
+            if attempt or "never started" not in str(err):
+                raise
+            print(f"bench_swarm: {err}; trying again", file=sys.stderr, flush=True)
+            shutil.rmtree(out, ignore_errors=True)
+    raise AssertionError("unreachable")
+
+
+def _run_swarm_once(cmd: list[str], out: Path, env: dict[str, str], keep_trace: Path | None) -> dict:
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     stop, pss, cpu = threading.Event(), {}, []
