@@ -8,9 +8,7 @@
      Fast DDS's default (100) leaves the 101st participant on a host without one (it never matches).
      Socket buffers of 4 MiB (Linux caps them at net.core.rmem_max / wmem_max): with the default 208 KiB the
      discovery server's receive queue stands full while 100+ participants announce their endpoints, and what
-     overflows waits for the next resend.
-     clientAnnouncementPeriod: a discovery-server client announces itself every 450 ms by default until the
-     server answers; 100 ms, so a client that started while the server was busy is not left waiting. -->
+     overflows waits for the next resend. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -29,12 +27,6 @@
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
       <builtin>
-        <discovery_config>
-          <clientAnnouncementPeriod>
-            <sec>0</sec>
-            <nanosec>100000000</nanosec>
-          </clientAnnouncementPeriod>
-        </discovery_config>
         <mutation_tries>1000</mutation_tries>
       </builtin>
     </rtps>

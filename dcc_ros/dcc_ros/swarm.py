@@ -29,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +51,9 @@ SUPER_CLIENT_ENV = "ROS_SUPER_CLIENT"
 # Fast DDS profile of swarms above 32 agents on one host (UDP only, large socket buffers), and its discovery server's.
 UDP_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_udp_only.xml"
 SERVER_PROFILE = "dcc_discovery_server"
+# The discovery server's nice value: one process serves every participant, and among 100+ busy agent processes on
+# 2 cores at the default priority its receive queue stood full (8 MiB, datagrams dropped) while they started.
+SERVER_NICE = -10
 
 
 def _die_with_parent() -> None:
@@ -59,6 +63,15 @@ def _die_with_parent() -> None:
     except OSError:
         pass
     os.setpgrp()  # Ctrl-C at the terminal reaches the launcher only; it ends the children in order
+
+
+def _server_preexec() -> None:
+    """preexec_fn of the discovery server: as `_die_with_parent`, and ahead of the agents on the CPU where allowed."""
+    _die_with_parent()
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, SERVER_NICE)
+    except OSError:
+        pass  # without CAP_SYS_NICE it runs at the launcher's priority
 
 
 class ForkedProcess:
@@ -99,6 +112,7 @@ class Child:
     restarts: int = 0
     extra_env: dict[str, str] = field(default_factory=dict)  # this child's own additions to the swarm's env
     zygote: multiprocessing.context.BaseContext | None = None  # set: fork the agent from the warm zygote
+    preexec: Callable[[], None] = _die_with_parent  # run in an exec'd child before it starts
 
     def start(self, env: dict[str, str]) -> None:
         if self.zygote is not None:
@@ -112,7 +126,7 @@ class Child:
             return
         log = self.log_path.open("a")
         self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, env={**env, **self.extra_env},
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=self.preexec)
         log.close()
 
     def alive(self) -> bool:
@@ -429,7 +443,8 @@ class Launcher:
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         if server_argv is not None:
-            self.discovery_server = Child("discovery_server", server_argv, logs / "discovery_server.log")
+            self.discovery_server = Child("discovery_server", server_argv, logs / "discovery_server.log",
+                                          preexec=_server_preexec)
             self.discovery_server.start(env)
         # With a discovery server, the monitor is a super client: it learns every endpoint, as `ros2 bag` would.
         monitor_env = {SUPER_CLIENT_ENV: "TRUE"} if env.get(DISCOVERY_ENV) else {}
