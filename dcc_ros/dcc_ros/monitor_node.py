@@ -23,7 +23,8 @@ from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
-from .auth import swarm_key, verify
+from . import wire
+from .auth import swarm_key
 from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
 from .runtime import run_node
@@ -58,6 +59,7 @@ def msg_definitions_dir() -> Path:
 
 
 BAG_STORAGES = ("mcap", "sqlite3")
+WIRE_DECODERS = {Request: wire.decode_request, Reply: wire.decode_reply}
 
 
 class BagRecorder:
@@ -150,6 +152,8 @@ class MonitorNode(Node):
         if self.bag is not None:
             self.bag.write(topic, data)
         try:
+            if msg_type in WIRE_DECODERS:  # straight from the CDR: the monitor takes every protocol message
+                return WIRE_DECODERS[msg_type](data)
             return deserialize_message(data, msg_type)
         except Exception:  # noqa: BLE001 - any undecodable payload is just counted
             self.malformed += 1
@@ -157,7 +161,7 @@ class MonitorNode(Node):
 
     def _genuine(self, kind: str, msg) -> bool:  # noqa: ANN001
         """Signed by a swarm member and not a repeated delivery."""
-        if not verify(self.key, kind, msg):
+        if not wire.mac_ok(self.key, msg.signed, msg.mac):
             self.rejected[f"{kind}-bad-mac"] += 1
             return False
         if msg.episode_id in self.closed_episodes:
