@@ -60,27 +60,38 @@ def encode_observation(episode_id: int, step: int, agent_id: int, fov: np.ndarra
     return msg
 
 
+def checked_observation(episode_id: int, step: int, agent_id: int, fov: bytes, neighbor_ids: np.ndarray,
+                        neighbor_dx: np.ndarray, neighbor_dy: np.ndarray, cell: tuple[int, int],
+                        goal: tuple[int, int], previous_action: int, lost_ids: Iterable[int]) -> AgentObservation:
+    """An Observation's fields, validated and converted; raises ValueError naming the problem. Shared by the
+    rclpy message path (`decode_observation`) and the raw CDR one (`wire`)."""
+    fov_cells = np.frombuffer(fov, dtype=np.uint8)
+    if fov_cells.size != FOV_LEN:
+        raise ValueError(f"fov has {fov_cells.size} values, expected {FOV_LEN}")
+    if fov_cells.max(initial=0) > 1:
+        raise ValueError("fov holds values other than 0/1")
+    k = len(neighbor_ids)
+    if not (k == len(neighbor_dx) == len(neighbor_dy)):
+        raise ValueError("neighbor_ids/dx/dy lengths differ")
+    if k:
+        ids = np.asarray(neighbor_ids, dtype=np.int64)
+        offsets = np.stack([np.asarray(neighbor_dx), np.asarray(neighbor_dy)], axis=1).astype(np.int64)
+        if np.abs(offsets).max() > FOV_RADIUS:
+            raise ValueError("a neighbour offset lies outside the field of view")
+        if k > 1 and np.any(np.diff(ids) <= 0):
+            raise ValueError("neighbor_ids are not strictly ascending")
+    else:  # most agent-steps: nobody in view
+        ids, offsets = np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
+    if not -1 <= previous_action <= 4:
+        raise ValueError(f"previous_action {previous_action} out of range")
+    return AgentObservation(
+        episode_id=episode_id, step=step, agent_id=agent_id, fov=fov_cells.reshape(OBS_SHAPE).astype(np.float32),
+        cell=cell, goal=goal, previous_action=previous_action, neighbor_ids=ids, neighbor_offsets=offsets,
+        lost_ids=frozenset(lost_ids))
+
+
 def decode_observation(msg: Observation) -> AgentObservation:
     """Decode and validate; raises ValueError naming the problem."""
-    fov = np.frombuffer(bytes(msg.fov), dtype=np.uint8)
-    if fov.size != FOV_LEN:
-        raise ValueError(f"fov has {fov.size} values, expected {FOV_LEN}")
-    if fov.max(initial=0) > 1:
-        raise ValueError("fov holds values other than 0/1")
-    ids = np.asarray(msg.neighbor_ids, dtype=np.int64)
-    dx = np.asarray(msg.neighbor_dx, dtype=np.int64)
-    dy = np.asarray(msg.neighbor_dy, dtype=np.int64)
-    if not (len(ids) == len(dx) == len(dy)):
-        raise ValueError("neighbor_ids/dx/dy lengths differ")
-    if len(ids) and (np.abs(dx).max() > FOV_RADIUS or np.abs(dy).max() > FOV_RADIUS):
-        raise ValueError("a neighbour offset lies outside the field of view")
-    if len(ids) > 1 and np.any(np.diff(ids) <= 0):
-        raise ValueError("neighbor_ids are not strictly ascending")
-    if not -1 <= msg.previous_action <= 4:
-        raise ValueError(f"previous_action {msg.previous_action} out of range")
-    return AgentObservation(
-        episode_id=msg.episode_id, step=msg.step, agent_id=msg.agent_id,
-        fov=fov.reshape(OBS_SHAPE).astype(np.float32), cell=(msg.cell_x, msg.cell_y),
-        goal=(msg.goal_x, msg.goal_y), previous_action=msg.previous_action,
-        neighbor_ids=ids, neighbor_offsets=np.stack([dx, dy], axis=1) if len(ids) else np.zeros((0, 2), np.int64),
-        lost_ids=frozenset(msg.lost_ids))
+    return checked_observation(msg.episode_id, msg.step, msg.agent_id, bytes(msg.fov), msg.neighbor_ids,
+                               msg.neighbor_dx, msg.neighbor_dy, (msg.cell_x, msg.cell_y), (msg.goal_x, msg.goal_y),
+                               msg.previous_action, msg.lost_ids)

@@ -24,10 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcc_core.grid import FOV_RADIUS, OBS_SHAPE
-
 from .auth import MAC_SIZE
-from .codec import FOV_LEN, AgentObservation
+from .codec import AgentObservation, checked_observation
 
 ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR_LE, XCDR1, no options: what Fast DDS writes on this platform
 _HEADER = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, frame_id's length (1: the empty string)
@@ -256,30 +254,10 @@ class WireObservation:
 
     def observation(self) -> AgentObservation:
         """Validate and convert; raises ValueError naming the problem (the messages of `decode_observation`)."""
-        fov = np.frombuffer(self.fov, dtype=np.uint8)
-        if fov.size != FOV_LEN:
-            raise ValueError(f"fov has {fov.size} values, expected {FOV_LEN}")
-        if fov.max() > 1:
-            raise ValueError("fov holds values other than 0/1")
-        k = len(self.neighbor_ids)
-        if not (k == len(self.neighbor_dx) == len(self.neighbor_dy)):
-            raise ValueError("neighbor_ids/dx/dy lengths differ")
-        if k:
-            ids = self.neighbor_ids.astype(np.int64)
-            offsets = np.stack([self.neighbor_dx, self.neighbor_dy], axis=1).astype(np.int64)
-            if np.abs(offsets).max() > FOV_RADIUS:
-                raise ValueError("a neighbour offset lies outside the field of view")
-            if k > 1 and np.any(np.diff(ids) <= 0):
-                raise ValueError("neighbor_ids are not strictly ascending")
-        else:  # most agent-steps: nobody in view
-            ids, offsets = np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
         cx, cy, gx, gy, previous = self.cells
-        if not -1 <= previous <= 4:
-            raise ValueError(f"previous_action {previous} out of range")
-        return AgentObservation(
-            episode_id=self.episode_id, step=self.step, agent_id=self.agent_id,
-            fov=fov.reshape(OBS_SHAPE).astype(np.float32), cell=(cx, cy), goal=(gx, gy), previous_action=previous,
-            neighbor_ids=ids, neighbor_offsets=offsets, lost_ids=frozenset(self.lost_ids.tolist()))
+        return checked_observation(self.episode_id, self.step, self.agent_id, self.fov, self.neighbor_ids,
+                                   self.neighbor_dx, self.neighbor_dy, (cx, cy), (gx, gy), previous,
+                                   self.lost_ids.tolist())
 
 
 def decode_observation(data: bytes) -> WireObservation:
