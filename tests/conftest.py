@@ -1,10 +1,14 @@
 """Shared fixtures: the venv's interpreter, and an isolated ROS 2 environment per test.
 
-Every ROS test gets its own DDS domain id so tests (and developers' runs) never hear each other.
+Every ROS test gets its own DDS domain id so tests (and developers' runs) never hear each other, and UDP on
+loopback as dcc-swarm's processes use it (no shared memory, which a killed participant can leave blocked).
+Whatever processes a test leaves behind, even ones its killed launcher orphaned, are stopped after it, so a
+test that fails by timing out cannot slow down or block the tests after it.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import random
 import subprocess
@@ -13,12 +17,41 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
 VENV_PYTHON = BIN / "python"
 MAX_STEPS = 24  # swarm tests compare the first steps; an untrained policy would run all 256
+LOOPBACK_PROFILE = ROOT / "dcc_ros" / "config" / "fastdds_loopback.xml"
+PR_SET_CHILD_SUBREAPER = 36
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Orphans of a test's processes (children of a launcher killed at a timeout) are re-parented to pytest
+    # instead of init, so the reaper below finds them.
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+
+
+@pytest.fixture(autouse=True)
+def _reap_leftover_processes() -> Iterator[None]:
+    me = psutil.Process()
+    before = {child.pid for child in me.children(recursive=True)}
+    yield
+    left = [child for child in me.children(recursive=True) if child.pid not in before]
+    for child in left:
+        try:
+            child.terminate()
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(left, timeout=5)
+    for child in alive:
+        try:
+            child.kill()
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(alive, timeout=5)
 
 
 def _free_domain_id() -> int:
@@ -49,7 +82,9 @@ def ros_env(tmp_path: Path) -> dict[str, str]:
     env["ROS_DOMAIN_ID"] = str(_free_domain_id())
     env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
     env["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOOPBACK_PROFILE)
+    # SUBNET: under LOCALHOST rmw_fastrtps replaces the profile's transports with its own; loopback confines.
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
     env["PYTHONUNBUFFERED"] = "1"
     return env
 

@@ -125,6 +125,31 @@ def test_sigint_to_launcher_leaves_no_process_behind(lively_policy: Path, instan
     assert read_trace(tmp_path / "o" / "trace.jsonl"), "finished steps must be on disk"
 
 
+def test_swarm_on_one_host_maps_no_shared_memory_even_under_localhost(lively_policy: Path, instance_files: list[Path],
+                                                                     ros_env: dict[str, str], tmp_path: Path) -> None:
+    """Fast DDS's SHM transport stays off (a participant killed in its SHM port's creation blocks later ones)."""
+    env = {k: v for k, v in ros_env.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    proc = subprocess.Popen([str(BIN / "dcc-swarm"), "--policy", str(lively_policy), "--test-set",
+                             str(instance_files[6]), "--max-steps", "100000", "--out", str(tmp_path / "o")],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        trace = tmp_path / "o" / "trace.jsonl"
+        while time.monotonic() < deadline and not (trace.exists() and trace.stat().st_size > 0):
+            time.sleep(0.2)
+        assert read_trace(trace), "the swarm never stepped"
+        nodes = [p for p in psutil.Process(proc.pid).children(recursive=True) if "--ros-args" in p.cmdline()
+                 or p.name().startswith("dcc_agent")]
+        assert len(nodes) >= 10, "monitor, 8 agents and the simulator should be running"
+        for node in nodes:
+            shared = [m.path for m in node.memory_maps() if m.path.startswith("/dev/shm/fastrtps")]
+            assert not shared, f"{node.cmdline()} maps {shared}"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+
+
 def test_real_robot_pose_path_matches_the_grid_path(lively_policy: Path, instance_files: list[Path],
                                                     ros_env: dict[str, str], tmp_path: Path) -> None:
     """Noisy simulated robots driving to their goal poses give the same episode as grid positions."""

@@ -1,9 +1,10 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- Fast DDS profile for large swarms on one host: UDPv4 only (no shared-memory transport).
-     With many participants the SHM transport's port lock files collide ("Failed init_port ...
-     open_and_lock_file failed") and some participants never match; UDP on loopback does not.
-     dcc-swarm sets FASTRTPS_DEFAULT_PROFILES_FILE to this file above 32 agents processes; the discovery server
-     it starts reads it too.
+<!-- Fast DDS profile of one host's share of a large swarm across hosts: UDPv4 on every interface, no
+     shared-memory transport (with many participants the SHM transport's port lock files collide,
+     "Failed init_port ... open_and_lock_file failed", and some participants never match).
+     dcc-swarm sets FASTRTPS_DEFAULT_PROFILES_FILE to this file above 32 agents when it runs part of a swarm
+     (with agents-here, no-sim or discovery-server; a swarm on one host takes fastdds_loopback.xml); a copy
+     with an interfaceWhiteList keeps DDS on the swarm's interface.
      mutation_tries: a participant takes the first free metatraffic port of its domain, trying at most this many;
      Fast DDS's default (100) leaves the 101st participant on a host without one (it never matches).
      Socket buffers of 4 MiB (Linux caps them at net.core.rmem_max / wmem_max): with the default 208 KiB the

@@ -48,8 +48,12 @@ PR_SET_PDEATHSIG = 1
 SERVER_ABOVE = 16
 DISCOVERY_ENV = "ROS_DISCOVERY_SERVER"
 SUPER_CLIENT_ENV = "ROS_SUPER_CLIENT"
-# Fast DDS profile of swarms above 32 agents on one host (UDP only, large socket buffers), and its discovery server's.
+# Fast DDS profiles (each with its discovery server's): a swarm on one host, UDP on loopback without shared memory;
+# one host's share of a swarm across hosts above 32 processes, UDP on every interface.
+LOOPBACK_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_loopback.xml"
 UDP_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_udp_only.xml"
+PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 SERVER_PROFILE = "dcc_discovery_server"
 # The discovery server's nice value: one process serves every participant, and among 100+ busy agent processes on
 # 2 cores at the default priority its receive queue stood full (8 MiB, datagrams dropped) while they started.
@@ -402,6 +406,19 @@ def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, 
     return "server", f"127.0.0.1:{port}", [discovery_server_binary(), "-i", "0", "-l", "127.0.0.1", "-p", str(port)]
 
 
+def transport_profile(args: argparse.Namespace, n: int, env: dict[str, str]) -> Path | None:
+    """The Fast DDS profile dcc-swarm gives its processes, or None to leave the environment's choice alone.
+
+    A profile the user set is kept. A swarm on one host talks UDP over loopback (see the profile: a participant
+    killed in its SHM port's creation leaves a segment the next ones wait on forever). A host running part of a
+    swarm across hosts keeps Fast DDS's defaults up to 32 agents, and takes UDP on every interface above."""
+    if PROFILES_ENV in env:
+        return None
+    if args.agents_here == "all" and not args.no_sim and not args.discovery_server:
+        return LOOPBACK_PROFILE
+    return UDP_PROFILE if n > 32 else None
+
+
 def wait_for_monitor(out: Path, timeout_s: float) -> None:
     """Until the monitor has closed (fully counted) every episode the simulator ran: on a loaded machine it can
     lag the swarm by many steps, and stopping it early would lose the messages still queued for it."""
@@ -653,13 +670,15 @@ def run(args: argparse.Namespace) -> int:
         env[DISCOVERY_ENV] = server_address  # every participant is a client of the server
     else:
         env.pop(DISCOVERY_ENV, None)
-    if n > 32 and "FASTRTPS_DEFAULT_PROFILES_FILE" not in env:
-        # Many participants on one host: UDP only (the SHM transport's port locks collide, see the profile).
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(UDP_PROFILE)
-    if server_argv is not None and env.get("FASTRTPS_DEFAULT_PROFILES_FILE") == str(UDP_PROFILE):
-        # The discovery server reads no profile from the environment: it takes its own, in the same file, by flag
-        # (above all its socket buffers: it receives every participant's announcements).
-        server_argv += ["-x", f"{SERVER_PROFILE}@{UDP_PROFILE}"]
+    profile = transport_profile(args, n, env)
+    if profile is not None:
+        env[PROFILES_ENV] = str(profile)
+        if env.get(RANGE_ENV) == "LOCALHOST":
+            env[RANGE_ENV] = "SUBNET"  # LOCALHOST would replace the profile's transports; its loopback confines
+        if server_argv is not None:
+            # The discovery server reads no profile from the environment: it takes its own, in the same file, by
+            # flag (above all its socket buffers: it receives every participant's announcements).
+            server_argv += ["-x", f"{SERVER_PROFILE}@{profile}"]
     if args.no_auth:
         env.pop(SWARM_KEY_ENV, None)
     elif not env.get(SWARM_KEY_ENV):
