@@ -46,6 +46,7 @@ dcc_agent_host:           # one agent process (agent_ids is its own: "3", "0,2,5
     comm_mode: ""         # empty: the mode recorded in the policy file
     request_timeout_s: 2.0
     reply_timeout_s: 2.0
+    connect_timeout_s: 6.0  # waits go on this long for a neighbour not yet connected
     best_effort: false
     publish_markers: false
     resolution: 1.0

@@ -99,6 +99,10 @@ class AgentConfig:
     comm_mode: str = ""  # empty: the policy file's own mode
     request_timeout_s: float = 2.0
     reply_timeout_s: float = 2.0
+    # A wait goes on, up to this long after the step's observation, for a neighbour whose publisher to us has not
+    # matched yet: in large swarms publishers to new neighbours are created when first needed, and discovery
+    # can take longer than a bounded wait. A neighbour once matched and then gone is not waited for.
+    connect_timeout_s: float = 6.0
     best_effort: bool = False
     publish_markers: bool = False
     resolution: float = 1.0
@@ -126,6 +130,11 @@ class AgentNode(Node):
             raise ValueError(f"unknown comm_mode {self.comm_mode!r} ({', '.join(COMM_MODES)})")
         self.request_timeout = config.request_timeout_s
         self.reply_timeout = config.reply_timeout_s
+        self.connect_timeout = config.connect_timeout_s
+        # Per inbox topic: the peers whose publisher to it has matched at some point (heard from, or in the graph).
+        self.seen_writers: dict[str, set[int]] = {request_topic(agent_id): set(), reply_topic(agent_id): set()}
+        self.seen_requesters, self.seen_repliers = self.seen_writers.values()
+        self.connect_waits = 0  # bounded waits extended for a neighbour not yet connected
         self.best_effort = config.best_effort
         self.publish_markers = config.publish_markers
         self.resolution = config.resolution
@@ -352,6 +361,7 @@ class AgentNode(Node):
             self.drops.drop("request-bad-vector", f"decline from {msg.sender_id} carries a vector")
             return
         work.heard.add(msg.sender_id)
+        self.seen_requesters.add(msg.sender_id)
         self._advance()
 
     def on_reply(self, msg: wire.WireReply) -> None:
@@ -369,6 +379,7 @@ class AgentNode(Node):
             self.drops.drop("reply-bad-vector", f"sender {msg.sender_id}, {len(msg.message)} values")
             return
         work.replies[msg.sender_id] = vec
+        self.seen_repliers.add(msg.sender_id)
         self._advance()
 
     # --- steps 3 and 4 ------------------------------------------------------------------------------------
@@ -445,11 +456,32 @@ class AgentNode(Node):
         self.goal_pub.publish(goal)
 
     def on_wait_timeout(self) -> None:
-        """The watchdog: end the current bounded wait once its deadline has passed."""
-        if (self.wait_deadline is not None and time.monotonic() >= self.wait_deadline
+        """The watchdog: end the current bounded wait once its deadline has passed, unless a neighbour it waits
+        for has no matched publisher to us yet (then on, until the connect bound)."""
+        now = time.monotonic()
+        if (self.wait_deadline is not None and now >= self.wait_deadline
                 and self.work is not None and self.work.phase is not Phase.DONE):
+            if now < self.work.started + self.connect_timeout and self._unconnected(self.work):
+                self.connect_waits += 1
+                return  # the watchdog looks again at its next tick
             self.wait_deadline = None
             self._advance(timed_out=True)
+
+    def _unconnected(self, work: StepWork) -> set[int]:
+        """The neighbours this phase still waits for whose publisher to this agent's inbox never matched."""
+        if work.phase is Phase.REQUESTS:
+            topic, missing = request_topic(self.agent_id), set(work.neighbours) - work.heard
+        else:
+            topic, missing = reply_topic(self.agent_id), {j for j in work.scope if j not in work.replies}
+        missing -= self.lost_peers
+        if not missing:
+            return set()
+        seen = self.seen_writers[topic]
+        for info in self.get_publishers_info_by_topic(topic):
+            name = info.node_name
+            if name.startswith("dcc_agent_") and name[10:].isdigit():
+                seen.add(int(name[10:]))
+        return missing - seen
 
     def _markers(self, work: StepWork) -> MarkerArray:
         """RViz: this agent and its request edges of the step, in the map frame (metres)."""
@@ -567,6 +599,9 @@ def main(argv: list[str] | None = None) -> int:
         for node in nodes:
             if node.drops.total():
                 print(f"dcc_agent_{node.agent_id}: dropped {dict(node.drops.counts)}", file=sys.stderr)
+            if node.connect_waits:
+                print(f"dcc_agent_{node.agent_id}: {node.connect_waits} waits went on for a neighbour not yet "
+                      "connected", file=sys.stderr)
         executor.shutdown()
         rclpy.try_shutdown()
     return 0
