@@ -99,8 +99,10 @@ def cpu_ms_per_step(samples: list[tuple[int, dict[str, float]]]) -> dict[str, fl
 
 def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_process: int, executor: str,
               shared: str, qos: str, out: Path, env: dict[str, str], discovery: str = "auto",
-              spawn: str = "fork", keep_trace: Path | None = None, episodes: int = 1) -> dict:
-    """One dcc-swarm episode; `policy` may be a recorded trace (the messaging floor, `dcc_ros.floor`)."""
+              spawn: str = "fork", keep_trace: Path | None = None, episodes: int = 1,
+              failed_logs: Path | None = None) -> dict:
+    """One dcc-swarm episode; `policy` may be a recorded trace (the messaging floor, `dcc_ros.floor`). The logs of
+    a start that never matched are copied to a new folder in `failed_logs`."""
     cmd = [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
            "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
            "--executor", executor, "--shared-weights" if shared == "on" else "--no-shared-weights",
@@ -112,6 +114,11 @@ def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_proce
         except RuntimeError as err:
             if attempt or "never started" not in str(err):
                 raise
+            if failed_logs is not None and (out / "logs").is_dir():
+                failed_logs.mkdir(parents=True, exist_ok=True)
+                kept = Path(tempfile.mkdtemp(prefix=f"{test_set.stem}_", dir=failed_logs))
+                shutil.copytree(out / "logs", kept / "logs")
+                err = RuntimeError(f"{err} (logs kept in {kept})")
             print(f"bench_swarm: {err}; trying again", file=sys.stderr, flush=True)
             shutil.rmtree(out, ignore_errors=True)
     raise AssertionError("unreachable")
@@ -251,7 +258,6 @@ def main() -> int:
     for n in args.agents:
         test_set = ROOT / "data" / "testsets" / f"{args.map_size}length_{n}agents_0.3density.pth.gz"
         for mode in args.modes:
-            baseline, policy_cpu = in_process(args.policy, test_set, mode, args.max_steps)
             for executor, shared, qos, discovery, spawn in itertools.product(
                     args.executors, args.shared_weights, args.qos, args.discovery, args.spawn):
                 trees = {"this tree": env}
@@ -260,7 +266,11 @@ def main() -> int:
                     trees[str(args.against_tree)] = dict(env, PYTHONPATH=f"{other / 'dcc_ros'}:{other}")
                 runs: dict[str, list[dict]] = {tree: [] for tree in trees}
                 floors: dict[str, list[dict]] = {tree: [] for tree in trees}
+                baselines: list[tuple[float, float]] = []
                 for k in range(args.runs):
+                    # The baseline before every run, median of all: one measurement taken while the machine is
+                    # busy (the last run's processes still exiting) would skew every ratio.
+                    baselines.append(in_process(args.policy, test_set, mode, args.max_steps))
                     # Alternate the order, so that a drift of the machine's speed hits both trees alike.
                     for tree in (list(trees) if k % 2 == 0 else list(trees)[::-1]):
                         recorded = args.out / f"trace_{n}_{mode}_{len(rows)}_{list(trees).index(tree)}.jsonl"
@@ -268,12 +278,15 @@ def main() -> int:
                         with tempfile.TemporaryDirectory() as tmp:
                             runs[tree].append(run_swarm(args.policy, test_set, *setting, Path(tmp) / "swarm",
                                                         trees[tree], discovery, spawn,
-                                                        keep_trace=recorded if k == 0 else None))
+                                                        keep_trace=recorded if k == 0 else None,
+                                                        failed_logs=args.out / "failed_starts"))
                         if args.floor and tree == "this tree":  # the same messages without the policy, right after
                             with tempfile.TemporaryDirectory() as tmp:
                                 floors[tree].append(run_swarm(recorded, test_set, *setting, Path(tmp) / "swarm",
                                                               trees[tree], discovery, spawn,
                                                               episodes=args.floor_episodes))
+                baseline = statistics.median(b[0] for b in baselines)
+                policy_cpu = statistics.median(b[1] for b in baselines)
                 for tree, tree_runs in runs.items():
                     swarm = sorted(tree_runs, key=lambda r: r["step_ms_median"])[len(tree_runs) // 2]
                     agents_cpu = median_of(tree_runs, "agents_cpu_ms_per_agent_step")
