@@ -125,6 +125,16 @@ def test_sigint_to_launcher_leaves_no_process_behind(lively_policy: Path, instan
     assert read_trace(tmp_path / "o" / "trace.jsonl"), "finished steps must be on disk"
 
 
+def test_transport_profile_keeps_the_users_and_turns_localhost_into_subnet() -> None:
+    from dcc_ros.transport import LOOPBACK_PROFILE, profile_env
+
+    assert profile_env(LOOPBACK_PROFILE, {"FASTRTPS_DEFAULT_PROFILES_FILE": "/mine.xml"}) == {}
+    assert profile_env(LOOPBACK_PROFILE, {}) == {"FASTRTPS_DEFAULT_PROFILES_FILE": str(LOOPBACK_PROFILE)}
+    assert profile_env(LOOPBACK_PROFILE, {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}) == {
+        "FASTRTPS_DEFAULT_PROFILES_FILE": str(LOOPBACK_PROFILE), "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}
+    assert LOOPBACK_PROFILE.is_file()
+
+
 def test_swarm_on_one_host_maps_no_shared_memory_even_under_localhost(lively_policy: Path, instance_files: list[Path],
                                                                      ros_env: dict[str, str], tmp_path: Path) -> None:
     """Fast DDS's SHM transport stays off (a participant killed in its SHM port's creation blocks later ones)."""

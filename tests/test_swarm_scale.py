@@ -256,9 +256,9 @@ def test_killed_agent_at_64_processes_is_respawned_and_rejoins(
 
 def test_discovery_server_runs_with_the_large_swarm_profile(lively_policy: Path, four_agents: Path,
                                                             ros_env: dict[str, str], tmp_path: Path) -> None:
-    # Above 32 agents every participant takes the UDP-only profile; the discovery server takes its own profile of
+    # Above 32 agents a host of a multi-host swarm takes the UDP-only profile; the discovery server takes its own of
     # the same file by flag (4 MiB socket buffers) and must still be a server that the swarm discovers through.
-    from dcc_ros.swarm import UDP_PROFILE
+    from dcc_ros.transport import UDP_PROFILE
 
     env = dict(ros_env, FASTRTPS_DEFAULT_PROFILES_FILE=str(UDP_PROFILE))
     done = run_swarm(lively_policy, four_agents, tmp_path / "o", env, "--discovery", "server", "--max-steps", "6")

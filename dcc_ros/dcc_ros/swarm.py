@@ -41,6 +41,7 @@ from dcc_ros.auth import SWARM_KEY_ENV
 from dcc_ros.params import AGENTS, FAKE_ROBOTS, MONITOR, SIM, load_defaults
 from dcc_ros.progress import PROGRESS_MODES, EpisodeProgress
 from dcc_ros.runtime import EXECUTORS
+from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, UDP_PROFILE, profile_env
 
 PR_SET_PDEATHSIG = 1
 # Above this many agent processes `--discovery auto` starts a discovery server (README: at 4 processes both modes
@@ -48,12 +49,6 @@ PR_SET_PDEATHSIG = 1
 SERVER_ABOVE = 16
 DISCOVERY_ENV = "ROS_DISCOVERY_SERVER"
 SUPER_CLIENT_ENV = "ROS_SUPER_CLIENT"
-# Fast DDS profiles (each with its discovery server's): a swarm on one host, UDP on loopback without shared memory;
-# one host's share of a swarm across hosts above 32 processes, UDP on every interface.
-LOOPBACK_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_loopback.xml"
-UDP_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_udp_only.xml"
-PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
-RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 SERVER_PROFILE = "dcc_discovery_server"
 # The discovery server's nice value: one process serves every participant, and among 100+ busy agent processes on
 # 2 cores at the default priority its receive queue stood full (8 MiB, datagrams dropped) while they started.
@@ -672,9 +667,7 @@ def run(args: argparse.Namespace) -> int:
         env.pop(DISCOVERY_ENV, None)
     profile = transport_profile(args, n, env)
     if profile is not None:
-        env[PROFILES_ENV] = str(profile)
-        if env.get(RANGE_ENV) == "LOCALHOST":
-            env[RANGE_ENV] = "SUBNET"  # LOCALHOST would replace the profile's transports; its loopback confines
+        env.update(profile_env(profile, env))
         if server_argv is not None:
             # The discovery server reads no profile from the environment: it takes its own, in the same file, by
             # flag (above all its socket buffers: it receives every participant's announcements).

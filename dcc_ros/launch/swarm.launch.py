@@ -4,20 +4,24 @@
 
 `dcc-swarm` does the same with plain processes (and writes summary.json); this file is the ROS-native way.
 Both start from the defaults file, config/swarm.yaml; the launch arguments (`dcc_ros.params.LAUNCH_ARGUMENTS`)
-override it.
+override it. Like `dcc-swarm`, it runs every node on UDP over loopback without shared memory
+(`dcc_ros.transport`) unless FASTRTPS_DEFAULT_PROFILES_FILE is set.
 """
 
+import os
 from pathlib import Path
 
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from dcc_ros.params import AGENTS, LAUNCH_ARGUMENTS, MONITOR, SIM, launch_parameters, load_defaults
+from dcc_ros.transport import profile_env
 
 # Beside this file in the source tree and in the installed share/dcc_ros alike.
 DEFAULTS = load_defaults(Path(__file__).resolve().parents[1] / "config" / "swarm.yaml")
+LOOPBACK_PROFILE = Path(__file__).resolve().parents[1] / "config" / "fastdds_loopback.xml"
 
 
 def _nodes(context):  # noqa: ANN001, ANN202
@@ -35,4 +39,6 @@ def _nodes(context):  # noqa: ANN001, ANN202
 def generate_launch_description() -> LaunchDescription:
     args = [DeclareLaunchArgument(name, default_value=str(DEFAULTS[sections[0]][name]))
             for name, sections in LAUNCH_ARGUMENTS.items()]
-    return LaunchDescription([*args, OpaqueFunction(function=_nodes)])
+    transport = [SetEnvironmentVariable(name, value)
+                 for name, value in profile_env(LOOPBACK_PROFILE, os.environ).items()]
+    return LaunchDescription([*args, *transport, OpaqueFunction(function=_nodes)])
