@@ -1,5 +1,6 @@
 """Bounded waits count from a connected channel: a neighbour whose publisher to an agent has not matched yet
-(created when first needed, discovery still running) is waited for up to the connect bound, not timed out."""
+(created when first needed, discovery still running) is waited for up to the connect bound, not timed out; a
+neighbour whose publisher has matched (found in the ROS graph) and stays silent times out at the bound."""
 
 from __future__ import annotations
 
@@ -16,9 +17,10 @@ PROCS = Path(__file__).parent / "ros_procs"
 POLICY = Path(__file__).parents[1] / "models" / "dcc_policy.pt"
 
 
-@pytest.mark.parametrize(("connect_timeout", "timed_out"), [("6.0", "[]"), ("0.0", "[2]")])
-def test_a_wait_goes_on_for_a_neighbour_not_yet_connected(connect_timeout: str, timed_out: str, venv_python: str,
-                                                          ros_env: dict[str, str]) -> None:
+@pytest.mark.parametrize(("connect_timeout", "peer", "timed_out"),
+                         [("6.0", "1.5", "[]"), ("0.0", "1.5", "[2]"), ("6.0", "silent", "[2]")])
+def test_a_wait_goes_on_for_a_neighbour_not_yet_connected(connect_timeout: str, peer: str, timed_out: str,
+                                                          venv_python: str, ros_env: dict[str, str]) -> None:
     env = dict(ros_env, DCC_SWARM_KEY="3c" * 16, PYTHONPATH=str(PROCS))
     agent = subprocess.Popen([venv_python, "-m", "dcc_ros.agent_node", "--ros-args", "-p", "agent_ids:=1",
                               "-p", f"policy:={POLICY}", "-p", "num_agents:=4", "-p", "precreate_publishers:=false",
@@ -26,16 +28,19 @@ def test_a_wait_goes_on_for_a_neighbour_not_yet_connected(connect_timeout: str, 
                               "-p", f"connect_timeout_s:={connect_timeout}"],
                              env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     try:
-        # The peer's publisher to agent 1 appears 1.5 s after the observation: five bounded waits later.
-        peer = subprocess.run([venv_python, str(PROCS / "late_peer.py"), "1.5"], env=env, capture_output=True,
+        # "1.5": the peer's publisher to agent 1 appears 1.5 s after the observation, five bounded waits later;
+        # "silent": it is matched from the start and never sends.
+        done = subprocess.run([venv_python, str(PROCS / "late_peer.py"), peer], env=env, capture_output=True,
                               text=True, timeout=120)
     finally:
         time.sleep(0.2)
         agent.send_signal(signal.SIGINT)
         log = agent.communicate(timeout=60)[1]
-    assert peer.returncode == 0, peer.stdout + peer.stderr + log
-    action = re.search(r"ACTION timed_out=(\[.*?\])", peer.stdout)
-    assert action is not None, peer.stdout
-    assert action.group(1) == timed_out, peer.stdout + log
+    assert done.returncode == 0, done.stdout + done.stderr + log
+    action = re.search(r"ACTION timed_out=(\[.*?\]) requested=\[.*?\] ms=(\d+)", done.stdout)
+    assert action is not None, done.stdout
+    assert action.group(1) == timed_out, done.stdout + log
+    if peer == "silent":  # connected, so the 0.3 s bound holds (two rounds at most), not the 6 s connect bound
+        assert int(action.group(2)) < 2000, done.stdout + log
     if timed_out == "[]":
         assert "waits went on for a neighbour not yet connected" in log, log

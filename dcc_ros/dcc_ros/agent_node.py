@@ -47,6 +47,7 @@ from .runtime import make_executor, spin_while
 from .topics import (
     COMMANDED_TOPIC,
     action_topic,
+    agent_ns,
     goal_pose_topic,
     markers_topic,
     observation_topic,
@@ -477,10 +478,11 @@ class AgentNode(Node):
         if not missing:
             return set()
         seen = self.seen_writers[topic]
+        prefix = agent_ns(0)[:-1]  # "/agent_": an agent node's namespace names its id (its name may be remapped)
         for info in self.get_publishers_info_by_topic(topic):
-            name = info.node_name
-            if name.startswith("dcc_agent_") and name[10:].isdigit():
-                seen.add(int(name[10:]))
+            ns = info.node_namespace
+            if ns.startswith(prefix) and ns[len(prefix):].isdigit():
+                seen.add(int(ns[len(prefix):]))
         return missing - seen
 
     def _markers(self, work: StepWork) -> MarkerArray:
