@@ -1,6 +1,7 @@
-"""Bounded waits count from a connected channel: a neighbour whose publisher to an agent has not matched yet
-(created when first needed, discovery still running) is waited for up to the connect bound, not timed out; a
-neighbour whose publisher has matched (found in the ROS graph) and stays silent times out at the bound."""
+"""Bounded waits count from a proven channel: a neighbour never heard from, whose publisher to an agent is
+created when first needed (discovery may still be running), is waited for up to the connect bound, not timed
+out; with publishers created ahead (the start barrier proves every channel) a silent neighbour times out at the
+bound."""
 
 from __future__ import annotations
 
@@ -17,13 +18,16 @@ PROCS = Path(__file__).parent / "ros_procs"
 POLICY = Path(__file__).parents[1] / "models" / "dcc_policy.pt"
 
 
-@pytest.mark.parametrize(("connect_timeout", "peer", "timed_out"),
-                         [("6.0", "1.5", "[]"), ("0.0", "1.5", "[2]"), ("6.0", "silent", "[2]")])
-def test_a_wait_goes_on_for_a_neighbour_not_yet_connected(connect_timeout: str, peer: str, timed_out: str,
-                                                          venv_python: str, ros_env: dict[str, str]) -> None:
+@pytest.mark.parametrize(("connect_timeout", "peer", "precreate", "timed_out"),
+                         [("6.0", "1.5", "false", "[]"), ("0.0", "1.5", "false", "[2]"),
+                          ("6.0", "silent", "true", "[2]")])
+def test_a_wait_goes_on_for_a_neighbour_not_yet_connected(connect_timeout: str, peer: str, precreate: str,
+                                                          timed_out: str, venv_python: str,
+                                                          ros_env: dict[str, str]) -> None:
     env = dict(ros_env, DCC_SWARM_KEY="3c" * 16, PYTHONPATH=str(PROCS))
     agent = subprocess.Popen([venv_python, "-m", "dcc_ros.agent_node", "--ros-args", "-p", "agent_ids:=1",
-                              "-p", f"policy:={POLICY}", "-p", "num_agents:=4", "-p", "precreate_publishers:=false",
+                              "-p", f"policy:={POLICY}", "-p", "num_agents:=4",
+                              "-p", f"precreate_publishers:={precreate}",
                               "-p", "request_timeout_s:=0.3", "-p", "reply_timeout_s:=0.3",
                               "-p", f"connect_timeout_s:={connect_timeout}"],
                              env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
@@ -40,7 +44,7 @@ def test_a_wait_goes_on_for_a_neighbour_not_yet_connected(connect_timeout: str, 
     action = re.search(r"ACTION timed_out=(\[.*?\]) requested=\[.*?\] ms=(\d+)", done.stdout)
     assert action is not None, done.stdout
     assert action.group(1) == timed_out, done.stdout + log
-    if peer == "silent":  # connected, so the 0.3 s bound holds (two rounds at most), not the 6 s connect bound
+    if peer == "silent":  # proven, so the 0.3 s bound holds (two rounds at most), not the 6 s connect bound
         assert int(action.group(2)) < 2000, done.stdout + log
     if timed_out == "[]":
         assert "waits went on for a neighbour not yet connected" in log, log

@@ -47,7 +47,6 @@ from .runtime import make_executor, spin_while
 from .topics import (
     COMMANDED_TOPIC,
     action_topic,
-    agent_ns,
     goal_pose_topic,
     markers_topic,
     observation_topic,
@@ -100,9 +99,9 @@ class AgentConfig:
     comm_mode: str = ""  # empty: the policy file's own mode
     request_timeout_s: float = 2.0
     reply_timeout_s: float = 2.0
-    # A wait goes on, up to this long after the step's observation, for a neighbour whose publisher to us has not
-    # matched yet: in large swarms publishers to new neighbours are created when first needed, and discovery
-    # can take longer than a bounded wait. A neighbour once matched and then gone is not waited for.
+    # A wait goes on, up to this long after the step's observation, for a neighbour whose channel to us is not
+    # proven yet (never heard from, no publishers created ahead): in large swarms publishers to new neighbours
+    # are created when first needed, and discovery can take longer than a bounded wait.
     connect_timeout_s: float = 6.0
     best_effort: bool = False
     publish_markers: bool = False
@@ -132,9 +131,10 @@ class AgentNode(Node):
         self.request_timeout = config.request_timeout_s
         self.reply_timeout = config.reply_timeout_s
         self.connect_timeout = config.connect_timeout_s
-        # Per inbox topic: the peers whose publisher to it has matched at some point (heard from, or in the graph).
-        self.seen_writers: dict[str, set[int]] = {request_topic(agent_id): set(), reply_topic(agent_id): set()}
-        self.seen_requesters, self.seen_repliers = self.seen_writers.values()
+        # Per round: the peers whose channel to this agent is proven, by a message heard on it or by the start
+        # barrier (publishers created ahead, `ensure_peer_publishers`).
+        self.seen_requesters: set[int] = set()
+        self.seen_repliers: set[int] = set()
         self.connect_waits = 0  # bounded waits extended for a neighbour not yet connected
         self.best_effort = config.best_effort
         self.publish_markers = config.publish_markers
@@ -191,11 +191,15 @@ class AgentNode(Node):
         return box
 
     def ensure_peer_publishers(self, peers: range | list[int]) -> None:
-        """Create round-1 and round-2 publishers ahead of the first step (the launcher does this)."""
+        """Create round-1 and round-2 publishers ahead of the first step (the launcher does this). Every peer does
+        the same, and the simulator starts only once all these channels have matched, so each peer's channel to
+        this agent counts as proven from the start."""
         for j in peers:
             if j != self.agent_id:
                 self._outbox(self.request_out, Request, request_topic, j)
                 self._outbox(self.reply_out, Reply, reply_topic, j)
+                self.seen_requesters.add(j)
+                self.seen_repliers.add(j)
 
     def inject(self, msg: bytes, handler) -> None:  # noqa: ANN001
         """The transport's fault injector: drop or delay incoming protocol messages as configured."""
@@ -458,7 +462,7 @@ class AgentNode(Node):
 
     def on_wait_timeout(self) -> None:
         """The watchdog: end the current bounded wait once its deadline has passed, unless a neighbour it waits
-        for has no matched publisher to us yet (then on, until the connect bound)."""
+        for has no proven channel to us yet (then on, until the connect bound)."""
         now = time.monotonic()
         if (self.wait_deadline is not None and now >= self.wait_deadline
                 and self.work is not None and self.work.phase is not Phase.DONE):
@@ -469,21 +473,13 @@ class AgentNode(Node):
             self._advance(timed_out=True)
 
     def _unconnected(self, work: StepWork) -> set[int]:
-        """The neighbours this phase still waits for whose publisher to this agent's inbox never matched."""
+        """The neighbours this phase still waits for whose channel to this agent is not proven. (Not the ROS
+        graph: there a peer's publisher shows up before discovery has matched it with this agent's reader.)"""
         if work.phase is Phase.REQUESTS:
-            topic, missing = request_topic(self.agent_id), set(work.neighbours) - work.heard
+            missing, seen = set(work.neighbours) - work.heard, self.seen_requesters
         else:
-            topic, missing = reply_topic(self.agent_id), {j for j in work.scope if j not in work.replies}
-        missing -= self.lost_peers
-        if not missing:
-            return set()
-        seen = self.seen_writers[topic]
-        prefix = agent_ns(0)[:-1]  # "/agent_": an agent node's namespace names its id (its name may be remapped)
-        for info in self.get_publishers_info_by_topic(topic):
-            ns = info.node_namespace
-            if ns.startswith(prefix) and ns[len(prefix):].isdigit():
-                seen.add(int(ns[len(prefix):]))
-        return missing - seen
+            missing, seen = {j for j in work.scope if j not in work.replies}, self.seen_repliers
+        return missing - self.lost_peers - seen
 
     def _markers(self, work: StepWork) -> MarkerArray:
         """RViz: this agent and its request edges of the step, in the map frame (metres)."""
