@@ -24,7 +24,6 @@ ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / ".venv" / "bin"
 VENV_PYTHON = BIN / "python"
 MAX_STEPS = 24  # swarm tests compare the first steps; an untrained policy would run all 256
-LOOPBACK_PROFILE = ROOT / "dcc_ros" / "config" / "fastdds_loopback.xml"
 PR_SET_CHILD_SUBREAPER = 36
 
 
@@ -82,9 +81,11 @@ def ros_env(tmp_path: Path) -> dict[str, str]:
     env["ROS_DOMAIN_ID"] = str(_free_domain_id())
     env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
     env["RMW_IMPLEMENTATION"] = "rmw_fastrtps_cpp"
-    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(LOOPBACK_PROFILE)
+    from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, RANGE_ENV
+
+    env[PROFILES_ENV] = str(LOOPBACK_PROFILE)  # whatever the host's environment names
     # SUBNET: under LOCALHOST rmw_fastrtps replaces the profile's transports with its own; loopback confines.
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    env[RANGE_ENV] = "SUBNET"
     env["PYTHONUNBUFFERED"] = "1"
     return env
 

@@ -81,6 +81,7 @@ class StepWork:
     phase: Phase = Phase.REQUESTS
     e1: torch.Tensor | None = None  # the answer that ended the request round
     timed_out: set[int] = field(default_factory=set)
+    connect_waited: set[Phase] = field(default_factory=set)  # rounds whose wait went on past its bound
 
 
 @dataclass
@@ -467,7 +468,9 @@ class AgentNode(Node):
         if (self.wait_deadline is not None and now >= self.wait_deadline
                 and self.work is not None and self.work.phase is not Phase.DONE):
             if now < self.work.started + self.connect_timeout and self._unconnected(self.work):
-                self.connect_waits += 1
+                if self.work.phase not in self.work.connect_waited:
+                    self.work.connect_waited.add(self.work.phase)
+                    self.connect_waits += 1
                 return  # the watchdog looks again at its next tick
             self.wait_deadline = None
             self._advance(timed_out=True)

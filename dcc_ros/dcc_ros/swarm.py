@@ -401,14 +401,13 @@ def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, 
     return "server", f"127.0.0.1:{port}", [discovery_server_binary(), "-i", "0", "-l", "127.0.0.1", "-p", str(port)]
 
 
-def transport_profile(args: argparse.Namespace, n: int, env: dict[str, str]) -> Path | None:
+def transport_profile(args: argparse.Namespace, n: int) -> Path | None:
     """The Fast DDS profile dcc-swarm gives its processes, or None to leave the environment's choice alone.
 
-    A profile the user set is kept. A swarm on one host talks UDP over loopback (see the profile: a participant
-    killed in its SHM port's creation leaves a segment the next ones wait on forever). A host running part of a
-    swarm across hosts keeps Fast DDS's defaults up to 32 agents, and takes UDP on every interface above."""
-    if PROFILES_ENV in env:
-        return None
+    A swarm on one host talks UDP over loopback (see the profile: a participant killed in its SHM port's creation
+    leaves a segment the next ones wait on forever). A host running part of a swarm across hosts keeps Fast DDS's
+    defaults up to 32 agents, and takes UDP on every interface above. (A profile the user set is kept:
+    `transport.profile_env`.)"""
     if args.agents_here == "all" and not args.no_sim and not args.discovery_server:
         return LOOPBACK_PROFILE
     return UDP_PROFILE if n > 32 else None
@@ -665,13 +664,13 @@ def run(args: argparse.Namespace) -> int:
         env[DISCOVERY_ENV] = server_address  # every participant is a client of the server
     else:
         env.pop(DISCOVERY_ENV, None)
-    profile = transport_profile(args, n, env)
+    profile = transport_profile(args, n)
     if profile is not None:
         env.update(profile_env(profile, env))
-        if server_argv is not None:
-            # The discovery server reads no profile from the environment: it takes its own, in the same file, by
-            # flag (above all its socket buffers: it receives every participant's announcements).
-            server_argv += ["-x", f"{SERVER_PROFILE}@{profile}"]
+    if server_argv is not None and env.get(PROFILES_ENV) in (str(LOOPBACK_PROFILE), str(UDP_PROFILE)):
+        # The discovery server reads no profile from the environment: it takes its own, in the participants'
+        # file, by flag (above all its socket buffers: it receives every participant's announcements).
+        server_argv += ["-x", f"{SERVER_PROFILE}@{env[PROFILES_ENV]}"]
     if args.no_auth:
         env.pop(SWARM_KEY_ENV, None)
     elif not env.get(SWARM_KEY_ENV):

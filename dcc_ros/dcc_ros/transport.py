@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-CONFIG = Path(__file__).resolve().parents[1] / "config"  # the source tree's and the installed share/dcc_ros's
+CONFIG = Path(__file__).resolve().parents[1] / "config"  # the source tree's (dcc_ros is installed editable)
 LOOPBACK_PROFILE = CONFIG / "fastdds_loopback.xml"  # one host: UDP on 127.0.0.1, no SHM
 UDP_PROFILE = CONFIG / "fastdds_udp_only.xml"  # one host's share of a large swarm across hosts: UDP everywhere
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
