@@ -4,8 +4,9 @@
     dcc-eval --policy PATH|expert|follow --map FILE.map --scen FILE.scen [FILE.scen ...] --agents 8 16 32 64
              [--comm-mode dcc|rr-n2|none] [--form batched|per-agent] [--json OUT] [--trace OUT.jsonl]
              [--workers K] [--max-steps T] [--expert-time-limit S] [--no-progress]
-             [--shield none|cs-pibt] [--shield-stall-steps K] [--shield-top-priority]
+             [--shield none|cs-pibt|distributed] [--shield-stall-steps K] [--shield-top-priority]
              [--shield-rescue-after R] [--shield-rescue-steps H]
+             [--shield-flood-rounds F] [--shield-commit-depth C] [--shield-message-loss P]
 
 Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
 maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
@@ -42,6 +43,7 @@ from typing import Protocol
 import numpy as np
 
 from dcc_core import expert, testsets
+from dcc_core.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
 from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
 from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
@@ -192,6 +194,11 @@ class CaseResult:
     trace: list[TraceStep] | None = None
     shield_changes: int = 0  # actions the shield changed (applied != proposed)
     shield_rescued_steps: int = 0  # steps the shield executed from a rescue plan
+    # The distributed shield's traffic (0 for the others) and its audit: vertex or swap conflicts executed.
+    shield_messages: int = 0
+    shield_bytes: int = 0
+    shield_rounds: tuple[int, ...] = ()  # per step
+    conflicts: int = 0
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
@@ -209,7 +216,7 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
         policy.reset(world)
     except NoPlanError:
         return CaseResult(case, False, world.max_steps, 0, time.perf_counter() - started, trace)
-    total_requests = 0
+    total_requests = conflicts = 0
     while not world.done and world.t < world.max_steps:
         positions = world.positions  # step() replaces the array, so this stays the "before" positions
         actions, requests = policy.act(world)
@@ -218,16 +225,22 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
             q = getattr(policy, "last_q", None)
             if q is None:
                 raise ValueError("a shield needs a policy with Q values (a learned policy)")
-            proposed, actions = actions, guard(positions, q, actions)
+            extra = {"fov": world.observe()[0]} if shield.name == "distributed" else {}
+            proposed, actions = actions, guard(positions, q, actions, **extra)
         result = world.step(actions)
         if guard is not None and result.collided.any():  # the shield promises conflict-free moves
-            raise RuntimeError(f"shielded step {world.t - 1} of case {case} collided")
+            if shield.name != "distributed":
+                raise RuntimeError(f"shielded step {world.t - 1} of case {case} collided")
+            conflicts += int(result.collided.sum())  # the audit: reported, must stay 0
         total_requests += len(requests)
         if trace is not None:
             trace.append((world.t - 1, positions, actions, result.rewards, requests, proposed))
     steps = world.t if world.done else world.max_steps
+    traffic = getattr(guard, "step_stats", [])
     return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace,
-                      guard.changed if guard is not None else 0, guard.rescued_steps if guard is not None else 0)
+                      guard.changed if guard is not None else 0, guard.rescued_steps if guard is not None else 0,
+                      sum(t.messages for t in traffic), sum(t.bytes for t in traffic),
+                      tuple(t.rounds for t in traffic), conflicts)
 
 
 # Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
@@ -298,8 +311,26 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
         "shield_rescue_after": spec.shield.rescue_after,
         "shield_rescue_steps": spec.shield.rescue_steps,
         "avg_shield_rescued_steps": float(np.mean([r.shield_rescued_steps for r in results])),
+        **(_distributed_summary(results, spec.shield) if spec.shield.name == "distributed" else {}),
+        "conflicts": int(sum(r.conflicts for r in results)),
         "per_case": [{"case": r.case, "success": r.success, "steps": r.steps, "requests": r.requests}
                      for r in results],
+    }
+
+
+def _distributed_summary(results: Sequence[CaseResult], shield: ShieldConfig) -> dict:
+    """The distributed shield's settings and traffic per executed step (all cases pooled)."""
+    steps = max(sum(len(r.shield_rounds) for r in results), 1)
+    rounds = np.concatenate([np.asarray(r.shield_rounds, dtype=np.float64) for r in results]) \
+        if any(r.shield_rounds for r in results) else np.zeros(1)
+    return {
+        "shield_flood_rounds": shield.flood_rounds,
+        "shield_commit_depth": shield.commit_depth,
+        "shield_message_loss": shield.message_loss,
+        "shield_messages_per_step": sum(r.shield_messages for r in results) / steps,
+        "shield_bytes_per_step": sum(r.shield_bytes for r in results) / steps,
+        "shield_rounds_mean": float(rounds.mean()),
+        "shield_rounds_p99": float(np.percentile(rounds, 99)),
     }
 
 
@@ -457,7 +488,21 @@ def build_parser() -> argparse.ArgumentParser:
                              f"expert's plan for a while (0: never; default {DEFAULT_RESCUE_AFTER})")
     parser.add_argument("--shield-rescue-steps", type=_positive_int, default=DEFAULT_RESCUE_STEPS,
                         help=f"cs-pibt: steps of the expert's plan a rescue executes (default {DEFAULT_RESCUE_STEPS})")
+    parser.add_argument("--shield-flood-rounds", type=_positive_int, default=DEFAULT_FLOOD_ROUNDS,
+                        help="distributed: announce rounds, how many hops of neighbours an agent plans with "
+                             f"(default {DEFAULT_FLOOD_ROUNDS})")
+    parser.add_argument("--shield-commit-depth", type=_positive_int, default=DEFAULT_COMMIT_DEPTH,
+                        help=f"distributed: the longest chain of commits (default {DEFAULT_COMMIT_DEPTH})")
+    parser.add_argument("--shield-message-loss", type=_loss_rate, default=0.0,
+                        help="distributed: drop this share of the shield's messages at random (seeded)")
     return parser
+
+
+def _loss_rate(text: str) -> float:
+    value = _positive_float(text) if text.strip() not in ("0", "0.0") else 0.0
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text!r}")
+    return value
 
 
 def load_sets(paths: Sequence[Path], cases: int | None) -> list[TestSet]:
@@ -488,7 +533,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit,
                       ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority,
-                                   args.shield_rescue_after, args.shield_rescue_steps))
+                                   args.shield_rescue_after, args.shield_rescue_steps,
+                                   flood_rounds=args.shield_flood_rounds, commit_depth=args.shield_commit_depth,
+                                   message_loss=args.shield_message_loss))
     if spec.builtin and (args.comm_mode or args.form or args.shield != "none"):
         parser.error(f"--comm-mode, --form and --shield apply to learned policies, not to the built-in {spec.name!r}")
     if (args.test_set is None) == (args.map is None):

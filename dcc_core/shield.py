@@ -14,11 +14,13 @@ PIBT's own distance order (with its swap technique) instead of its Q order.
 
 Rescue. PIBT's guarantee needs a biconnected map; in corridors a group can still fall into a livelock that
 no priority order leaves (two agents trading a corridor mouth back and forth). When some agent off its goal
-has not come closer to it for ``rescue_after`` steps, the shield asks the expert (``expert.solve``, LaCAM,
-with a budget of search iterations rather than seconds, so every machine plans the same) for a joint plan from
-the current configuration and executes its next ``rescue_steps`` steps; then the agents' own preferences
-resume. A rescue overrides the policy for every agent, so the count of rescued steps is reported beside the
-shield's changed actions.
+has not come closer to it for ``rescue_after`` steps, or the group as a whole has stalled (``GroupStall``: the
+count of agents on their goals at the same time has not passed its best for ``rescue_after`` steps while some
+agent left its goal in that time, agents taking turns on their goals), the shield asks the expert
+(``expert.solve``, LaCAM, with a budget of search iterations rather than seconds, so every machine plans the
+same) for a joint plan from the current configuration and executes its next ``rescue_steps`` steps; then the
+agents' own preferences resume. A rescue overrides the policy for every agent, so the count of rescued steps is
+reported beside the shield's changed actions.
 
 ``cs_pibt`` is a pure function of (grid, positions, goals, Q values, priorities, which agents take the
 distance order); ``CSPIBTShield`` carries the history along one episode (priorities and distances) and is
@@ -55,11 +57,12 @@ __all__ = [
     "DEFAULT_STALL_STEPS",
     "SHIELDS",
     "CSPIBTShield",
+    "GroupStall",
     "ShieldConfig",
     "cs_pibt",
 ]
 
-SHIELDS = ("none", "cs-pibt")
+SHIELDS = ("none", "cs-pibt", "distributed")
 # Chosen on the validation sets (data/validation), see docs/shield.md.
 DEFAULT_STALL_STEPS = 8
 DEFAULT_RESCUE_AFTER = 24
@@ -174,6 +177,54 @@ def cs_pibt(grid: np.ndarray, positions: np.ndarray, goals: np.ndarray, q_values
                         _mask(distance_order, n, "distance_order"), _mask(pinned, n, "pinned"))
 
 
+class GroupStall:
+    """Whether a group of agents has stopped progressing towards its goals, from one on-goal mask per step.
+
+    Progress is the group's: the number of its agents on their goals at the same time passing its best so far.
+    The group is stalled when that has not happened for ``after`` steps and some agent left its goal within the
+    last ``after`` steps: agents taking turns on their goals (one steps off to let another through, and back), a
+    livelock that a per-agent measure misses, since touching its goal counts as progress for the agent. A flat
+    count with no agent leaving is a group still walking to its goals, not stalled (an agent that stops getting
+    closer is the per-agent rule's). ``after=0``: never stalled. Pure bookkeeping over the masks it is given
+    (all agents, or a neighbourhood's); ``restart`` opens a new window (after a rescue), the best is kept.
+    """
+
+    def __init__(self, after: int) -> None:
+        if after < 0:
+            raise ValueError(f"after must be >= 0, got {after}")
+        self.after = after
+        self.best = -1  # most agents on their goals at the same time so far
+        self.since_best = 0  # steps since the count last passed its best
+        self.since_left: int | None = None  # steps since an agent last left its goal; None: none in the window
+        self._previous: np.ndarray | None = None
+
+    def update(self, on_goal: np.ndarray) -> bool:
+        """Take this step's on-goal mask (bool, one per agent, same agents every step); True: stalled."""
+        on_goal = np.asarray(on_goal, dtype=bool)
+        if self._previous is not None and on_goal.shape != self._previous.shape:
+            raise ValueError(f"on_goal must have shape {self._previous.shape}, got {on_goal.shape}")
+        count = int(on_goal.sum())
+        if count > self.best:
+            self.best, self.since_best = count, 0
+        else:
+            self.since_best += 1
+        if self._previous is not None and (self._previous & ~on_goal).any():
+            self.since_left = 0
+        elif self.since_left is not None:
+            self.since_left += 1
+        self._previous = on_goal.copy()
+        return self.stalled
+
+    @property
+    def stalled(self) -> bool:
+        return (self.after > 0 and self.since_best >= self.after and self.since_left is not None
+                and self.since_left < self.after)
+
+    def restart(self) -> None:
+        """Open a new window: the next stall needs another ``after`` steps without the best passed."""
+        self.since_best, self.since_left = 0, None
+
+
 class CSPIBTShield:
     """CS-PIBT along one episode: call it at every step with the positions and the agents' Q values.
 
@@ -182,13 +233,14 @@ class CSPIBTShield:
     whose distance now is no smaller than ``stall_steps`` steps ago (and that is off its goal) takes PIBT's
     distance order; so does the top-priority agent when ``top_priority``. ``stall_steps=0``: never.
     An agent that has not come closer to its goal than ever before for ``rescue_after`` steps starts a rescue
-    (module docstring); ``rescue_after=0``: never.
+    (module docstring); so does, with ``group_rescue``, a ``GroupStall`` of all agents over ``rescue_after`` steps;
+    ``rescue_after=0``: never.
     """
 
     def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None,
                  stall_steps: int = DEFAULT_STALL_STEPS, top_priority: bool = False,
                  rescue_after: int = 0, rescue_steps: int = DEFAULT_RESCUE_STEPS,
-                 rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS) -> None:
+                 rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS, group_rescue: bool = True) -> None:
         for name, value in (("stall_steps", stall_steps), ("rescue_after", rescue_after)):
             if value < 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -214,6 +266,8 @@ class CSPIBTShield:
         self._plan: np.ndarray | None = None  # (T+1, n, 2) configurations of the rescue under way
         self._plan_actions: np.ndarray | None = None
         self._plan_offset = 0
+        self.group_rescue = group_rescue
+        self._group = GroupStall(rescue_after if group_rescue else 0)  # agents taking turns on their goals
 
     def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
                  pinned: np.ndarray | None = None) -> np.ndarray:
@@ -250,14 +304,17 @@ class CSPIBTShield:
             closer = dist < self._best
             self._best = np.minimum(self._best, dist)
             self._stuck = np.where(closer | (dist == 0), 0, self._stuck + 1)
+        group_stalled = self._group.update(dist == 0)
         on_plan = (self._plan is not None and self._plan_offset < min(len(self._plan_actions), self.rescue_steps)
                    and np.array_equal(self._plan[self._plan_offset], positions))
         if not on_plan:
             self._plan = None
             # An agent that sent no action cannot follow a joint plan: no rescue while one is pinned.
-            if self.rescue_after == 0 or pinned.any() or self._stuck.max() < self.rescue_after:
+            stuck = self._stuck.max() >= self.rescue_after or group_stalled
+            if self.rescue_after == 0 or pinned.any() or not stuck:
                 return None
             self._stuck[:] = 0  # the next rescue waits another rescue_after steps, found or not
+            self._group.restart()
             plan = solve(self.grid, positions, self.goals, max_steps=512, time_limit_s=float("inf"),
                          config=SolverConfig(max_iterations=self.rescue_iterations))
             if plan is None or len(plan) < 2:
@@ -280,6 +337,10 @@ class ShieldConfig:
     rescue_after: int = DEFAULT_RESCUE_AFTER  # 0: no rescue
     rescue_steps: int = DEFAULT_RESCUE_STEPS
     rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS
+    # "distributed" (dcc_core.distributed_shield): announce rounds and the longest commit chain.
+    flood_rounds: int = 2
+    commit_depth: int = 16
+    message_loss: float = 0.0  # in-process only: the share of shield messages dropped at random (seeded)
 
     def __post_init__(self) -> None:
         if self.name not in SHIELDS:
@@ -288,13 +349,24 @@ class ShieldConfig:
             raise ValueError(f"shield stall steps must be >= 0, got {self.stall_steps}")
         if self.rescue_after < 0:
             raise ValueError(f"shield rescue-after must be >= 0, got {self.rescue_after}")
+        if not 0.0 <= self.message_loss < 1.0:
+            raise ValueError(f"shield message loss must be in [0, 1), got {self.message_loss}")
+        if self.flood_rounds < 1 or self.commit_depth < 1:
+            raise ValueError(f"shield flood rounds and commit depth must be >= 1, got {self.flood_rounds} "
+                             f"and {self.commit_depth}")
         if self.rescue_steps < 1 or self.rescue_iterations < 1:
             raise ValueError(f"shield rescue steps and iterations must be >= 1, got {self.rescue_steps} "
                              f"and {self.rescue_iterations}")
 
     def make(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None) -> CSPIBTShield | None:
-        """The shield for one episode; None for "none"."""
+        """The shield for one episode (central: ``CSPIBTShield``; "distributed": the in-process round simulator of
+        ``dcc_core.distributed_shield``); None for "none"."""
         if self.name == "none":
             return None
+        if self.name == "distributed":
+            from dcc_core.distributed_shield import DistributedShield
+
+            return DistributedShield(goals, self.stall_steps, self.flood_rounds, self.commit_depth,
+                                     message_loss=self.message_loss)
         return CSPIBTShield(grid, goals, dist, self.stall_steps, self.top_priority, self.rescue_after,
                             self.rescue_steps, self.rescue_iterations)

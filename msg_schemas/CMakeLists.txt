@@ -13,6 +13,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Action.msg"
   "msg/EpisodeStatus.msg"
   "msg/CommStats.msg"
+  "msg/ShieldMessage.msg"
   DEPENDENCIES std_msgs geometry_msgs
 )
 

@@ -218,3 +218,35 @@ def test_shielded_swarm_trace_equals_shielded_in_process_rollout(rescue_after: s
         assert got == want, f"step {want['step']} differs"
     assert any(line["proposed"] != line["actions"] for line in swarm), "the shield should have changed a move"
     assert all(r != -0.5 for line in swarm for r in line["rewards"]), "a shielded step never collides"
+
+
+@pytest.mark.parametrize("index", [8, 9])
+def test_distributed_shield_swarm_trace_equals_in_process_rollout(index: int, lively_policy: Path,
+                                                                    instance_files: list[Path],
+                                                                    ros_env: dict[str, str], tmp_path: Path) -> None:
+    """`--shield distributed`: the agents agree on their moves over the shield topic, the simulator only applies
+    and audits them; the trace equals `dcc-eval --form per-agent --shield distributed` line for line, nothing
+    conflicts, and the agents' shield traffic reaches summary.json."""
+    test_set = instance_files[index]
+    shield = ["--shield", "distributed"]
+    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4", *shield)
+    assert done.returncode == 0, done.stdout + done.stderr
+    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, *shield,
+                   "--json", str(tmp_path / "eval.json"))
+    swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
+    expected = read_trace(tmp_path / "eval.jsonl")
+    assert len(swarm) == len(expected) > 0
+    for got, want in zip(swarm, expected, strict=True):
+        assert got == want, f"step {want['step']} differs"
+    assert any(line["proposed"] != line["actions"] for line in swarm), "the shield should have changed a move"
+    summary = json.loads((tmp_path / "swarm" / "summary.json").read_text())
+    record = json.loads((tmp_path / "eval.json").read_text())
+    record = record[0] if isinstance(record, list) else record
+    assert summary["conflicts"] == record["conflicts"] == 0
+    assert summary["timeouts"] == 0
+    assert summary["shield_messages_per_step"] > 0
+    assert summary["shield_messages_per_step"] == pytest.approx(record["shield_messages_per_step"])
+    assert summary["shield_bytes_per_step"] == pytest.approx(record["shield_bytes_per_step"])
+    assert summary["shield_rounds_mean"] == pytest.approx(record["shield_rounds_mean"])
+    # The monitor heard every shield message the agents say they sent.
+    assert summary["monitor_shield_messages"] == round(summary["shield_messages_per_step"] * summary["steps"])

@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dcc_msgs.msg import Action, Observation, Reply, Request
+from dcc_msgs.msg import Action, Observation, Reply, Request, ShieldMessage
 from rclpy.serialization import deserialize_message, serialize_message
 
+from dcc_core.distributed_shield import Commit, Intent, Kind, ShieldView, decode_payload, encode_payload
 from dcc_ros import wire
 from dcc_ros.auth import MAC_SIZE, _fields, sign, verify
 from dcc_ros.codec import decode_observation as decode_observation_msg
@@ -103,12 +104,28 @@ def replies() -> list[Reply]:
 
 def actions() -> list[Action]:
     out = []
-    for req, tout, key in (([], [], None), ([2], [], KEY), ([1, 4, 9], [4], KEY), ([1, 2], [1, 2, 3], None)):
+    for k, (req, tout, key) in enumerate((([], [], None), ([2], [], KEY), ([1, 4, 9], [4], KEY),
+                                          ([1, 2], [1, 2, 3], None))):
         m = Action(episode_id=99, step=255, agent_id=31, action=3, compute_ms=1.25)
+        if k % 2:  # the distributed shield's fields
+            m.proposed_action, m.shield_messages, m.shield_bytes, m.shield_rounds = 1, 70000 + k, 2**31 + k, 9
         fill_header(m, 17, 18)
         m.q_values = array.array("f", VEC[:5].tobytes())
         m.requested_ids, m.timed_out_ids = req, tout
         sign(key, "action", m)
+        out.append(m)
+    return out
+
+
+def shield_messages() -> list[ShieldMessage]:
+    view = ShieldView(3, (5, 6), 2.5, ((4, 6), (5, 6)), (1, 7))
+    out = []
+    for kind, payload, key in ((Kind.ANNOUNCE, (view,), KEY), (Kind.INTENT, Intent((5, 7)), None),
+                               (Kind.COMMIT, Commit((5, 7), 3), KEY), (Kind.COMMIT, Commit(None), None)):
+        m = ShieldMessage(episode_id=41, step=8, sender_id=3, receiver_id=1, kind=int(kind), round=2)
+        fill_header(m, 4, 5)
+        m.data = array.array("B", encode_payload(payload))
+        sign(key, "shield", m)
         out.append(m)
     return out
 
@@ -143,7 +160,13 @@ def test_encoders_write_the_bytes_rclpy_writes() -> None:
         key = KEY if len(m.mac) else None
         ours = wire.encode_action(wire.header(17, 18), key, m.episode_id, m.step, m.agent_id, m.action,
                                   wire.f32_bytes(np.asarray(m.q_values)), list(m.requested_ids),
-                                  list(m.timed_out_ids), m.compute_ms)
+                                  list(m.timed_out_ids), m.compute_ms, m.proposed_action, m.shield_messages,
+                                  m.shield_bytes, m.shield_rounds)
+        assert_same_cdr(ours, m)
+    for m in shield_messages():
+        key = KEY if len(m.mac) else None
+        ours = wire.encode_shield(wire.header(4, 5), key, m.episode_id, m.step, m.sender_id, m.receiver_id, m.kind,
+                                  m.round, bytes(m.data))
         assert_same_cdr(ours, m)
     for m, args in observations():
         ours = wire.encode_observation(wire.header(1, 2), args["key"], args["episode_id"], args["step"],
@@ -178,7 +201,17 @@ def test_decoders_read_what_rclpy_writes_and_cover_the_signed_fields() -> None:
         assert d.q_values.tobytes() == np.asarray(m.q_values, np.float32).tobytes()
         assert d.requested_ids.tolist() == list(m.requested_ids)
         assert d.timed_out_ids.tolist() == list(m.timed_out_ids)
+        assert (d.proposed_action, d.shield_messages, d.shield_bytes, d.shield_rounds) == (
+            m.proposed_action, m.shield_messages, m.shield_bytes, m.shield_rounds)
         assert d.signed == _fields("action", m) and d.mac == bytes(m.mac)
+    for m in shield_messages():
+        m.header.frame_id = "abc"
+        d = wire.decode_shield(serialize_message(m))
+        assert (d.episode_id, d.step, d.sender_id, d.receiver_id, d.kind, d.round, d.data) == (
+            m.episode_id, m.step, m.sender_id, m.receiver_id, m.kind, m.round, bytes(m.data))
+        assert d.signed == _fields("shield", m) and d.mac == bytes(m.mac)
+        assert wire.mac_ok(KEY if len(m.mac) else None, d.signed, d.mac)
+        assert decode_payload(d.kind, d.data) is not None
     for m, _ in observations():
         m.header.frame_id = "a"
         d = wire.decode_observation(serialize_message(m))

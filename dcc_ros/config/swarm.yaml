@@ -26,7 +26,7 @@ dcc_sim:
     instance_path: ""     # .npz of grid, starts, goals, for renderers
     pose_source: grid     # grid, or robots: cells from /agent_<i>/pose
     robot_deadline_s: 30.0
-    shield: none          # none (the paper's rule) or cs-pibt
+    shield: none          # none (the paper's rule), cs-pibt (central), or distributed (the agents agree)
     shield_top_priority: false
     executor: events      # every node: events (rclpy's C++ EventsExecutor) or single (SingleThreadedExecutor)
 dcc_monitor:
@@ -55,6 +55,11 @@ dcc_agent_host:           # one agent process (agent_ids is its own: "3", "0,2,5
     inject_delay_s: 0.0
     inject_seed: 0
     inbox_readers: 1
+    shield: none          # distributed: agree on the move with the neighbours before acting
+    shield_stall_steps: 8
+    shield_flood_rounds: 2
+    shield_commit_depth: 16
+    shield_timeout_s: 1.0   # bounded wait of each shield round
     executor: events
 dcc_fake_robots:
   ros__parameters:

@@ -24,7 +24,7 @@ from enum import Enum
 import numpy as np
 import rclpy
 import torch
-from dcc_msgs.msg import Action, Observation, Reply, Request
+from dcc_msgs.msg import Action, Observation, Reply, Request, ShieldMessage
 from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -32,9 +32,21 @@ from rclpy.node import Node
 from std_msgs.msg import Bool
 from visualization_msgs.msg import Marker, MarkerArray
 
+from dcc_core.distributed_shield import (
+    DEFAULT_COMMIT_DEPTH,
+    DEFAULT_FLOOD_ROUNDS,
+    ShieldAgent,
+    ShieldMemory,
+    decode_payload,
+    encode_payload,
+    kind_of,
+    make_agent,
+    step_action,
+)
 from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
 from dcc_core.protocol import COMM_MODES
+from dcc_core.shield import DEFAULT_STALL_STEPS
 
 from . import wire
 from .auth import swarm_key
@@ -53,6 +65,7 @@ from .topics import (
     ready_topic,
     reply_topic,
     request_topic,
+    shield_topic,
 )
 
 ProtocolMessage = wire.WireRequest | wire.WireReply
@@ -63,6 +76,7 @@ class Phase(Enum):
 
     REQUESTS = "requests"  # proposed and sent round 1; hearing a request or decline from every neighbour
     REPLIES = "replies"  # answered and sent round 2; waiting for the replies of the neighbours it requested
+    SHIELD = "shield"  # decided; agreeing on the move with the neighbours (the distributed shield's rounds)
     DONE = "done"  # decided and published the action; later messages of this step are stale
 
 
@@ -82,6 +96,11 @@ class StepWork:
     e1: torch.Tensor | None = None  # the answer that ended the request round
     timed_out: set[int] = field(default_factory=set)
     connect_waited: set[Phase] = field(default_factory=set)  # rounds whose wait went on past its bound
+    proposed: int = -1  # the policy's own action, under the distributed shield
+    q: torch.Tensor | None = None
+    shield: ShieldAgent | None = None
+    shield_round: int = 0
+    shield_later: list[wire.WireShield] = field(default_factory=list)  # messages of later shield rounds
 
 
 @dataclass
@@ -113,6 +132,13 @@ class AgentConfig:
     inject_delay_s: float = 0.0
     inject_seed: int = 0
     inbox_readers: int = 1  # readers each inbox publisher must match before "ready" (2: the peer and a monitor)
+    # "distributed": after deciding, agree on a conflict-free joint move with the neighbours over the shield
+    # topic (dcc_core.distributed_shield); "none": send the policy's action (the simulator's rule applies).
+    shield: str = "none"
+    shield_stall_steps: int = DEFAULT_STALL_STEPS
+    shield_flood_rounds: int = DEFAULT_FLOOD_ROUNDS
+    shield_commit_depth: int = DEFAULT_COMMIT_DEPTH
+    shield_timeout_s: float = 1.0  # bounded wait of each shield round; then the agent plans without the missing
 
 
 class AgentNode(Node):
@@ -138,6 +164,17 @@ class AgentNode(Node):
         self.seen_repliers: set[int] = set()
         self.connect_waits = 0  # bounded waits extended for a neighbour not yet connected
         self.best_effort = config.best_effort
+        if config.shield not in ("none", "distributed"):
+            raise ValueError(f"agent shield must be 'none' or 'distributed', got {config.shield!r} (the central "
+                             "cs-pibt shield runs in the simulator)")
+        if config.shield_flood_rounds < 1 or config.shield_commit_depth < 1 or config.shield_stall_steps < 0:
+            raise ValueError("shield_flood_rounds and shield_commit_depth must be >= 1, shield_stall_steps >= 0")
+        self.shield_config = config
+        self.distributed = config.shield == "distributed"
+        self.shield_memory = ShieldMemory(agent_id, config.shield_stall_steps)
+        self.shield_out: dict[int, Outbox] = {}
+        self.seen_shielders: set[int] = set()
+        self.shield_early: dict[tuple[int, int], list[wire.WireShield]] = {}
         self.publish_markers = config.publish_markers
         self.resolution = config.resolution
 
@@ -172,6 +209,10 @@ class AgentNode(Node):
                                  inbox_qos(self.best_effort), raw=True)
         self.create_subscription(Reply, reply_topic(agent_id), lambda d: self.inject(d, self.on_reply_cdr),
                                  inbox_qos(self.best_effort), raw=True)
+        if self.distributed:
+            self.create_subscription(ShieldMessage, shield_topic(agent_id),
+                                     lambda d: self.inject(d, self.on_shield_cdr), inbox_qos(self.best_effort),
+                                     raw=True)
         self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
         self.inbox_readers = config.inbox_readers
         self.ready_timer = self.create_timer(0.2, self.check_ready)
@@ -201,6 +242,9 @@ class AgentNode(Node):
                 self._outbox(self.reply_out, Reply, reply_topic, j)
                 self.seen_requesters.add(j)
                 self.seen_repliers.add(j)
+                if self.distributed:
+                    self._outbox(self.shield_out, ShieldMessage, shield_topic, j)
+                    self.seen_shielders.add(j)
 
     def inject(self, msg: bytes, handler) -> None:  # noqa: ANN001
         """The transport's fault injector: drop or delay incoming protocol messages as configured."""
@@ -223,7 +267,7 @@ class AgentNode(Node):
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
         if self.action_pub.get_subscription_count() < 1:
             return
-        for box in (*self.request_out.values(), *self.reply_out.values()):
+        for box in (*self.request_out.values(), *self.reply_out.values(), *self.shield_out.values()):
             if box.publisher.get_subscription_count() < self.inbox_readers:
                 return
         self.ready_timer.cancel()
@@ -261,6 +305,8 @@ class AgentNode(Node):
                 self.get_logger().info(f"episode {obs.episode_id} starts: hidden state reset")
             self.episode_id = obs.episode_id
             self.hidden = torch.zeros_like(self.hidden)
+            self.shield_memory = ShieldMemory(self.agent_id, self.shield_config.shield_stall_steps)
+            self.shield_early = {k: v for k, v in self.shield_early.items() if k[0] == obs.episode_id}
             self.work, self.last_done_step = None, -1
             self.early = {k: v for k, v in self.early.items() if k[0] == obs.episode_id}
         current = self.work.obs.step if self.work is not None else self.last_done_step
@@ -288,6 +334,7 @@ class AgentNode(Node):
         for early in self.early.pop(key, []):
             (self.on_request if isinstance(early, wire.WireRequest) else self.on_reply)(early)
         self.early = {k: v for k, v in self.early.items() if k[0] == key[0] and k[1] > key[1]}
+        self.shield_early = {k: v for k, v in self.shield_early.items() if k[0] == key[0] and k[1] >= key[1]}
         self._advance()
 
     # --- message intake --------------------------------------------------------------------------------
@@ -442,15 +489,126 @@ class AgentNode(Node):
         repliers = sorted(work.replies)
         action, q, hidden_next = self.policy.decide(work.e1, self._stack(work.replies, repliers),
                                                     self._offsets_to(work, repliers))
+        self.hidden = hidden_next
+        if self.distributed:
+            work.proposed, work.q = int(action), q
+            self._start_shield(work)
+            return
+        self._publish_action(work, int(action), q)
+
+    def _publish_action(self, work: StepWork, action: int, q: torch.Tensor) -> None:
         self.wait_deadline = None
         work.phase = Phase.DONE
-        self.hidden = hidden_next
         self.last_done_step = work.obs.step
+        shield = work.shield
         self.action_pub.publish(wire.encode_action(
-            self._stamp(), self.key, work.obs.episode_id, work.obs.step, self.agent_id, int(action),
-            wire.f32_bytes(q.numpy()), work.scope, sorted(work.timed_out), (time.monotonic() - work.started) * 1e3))
+            self._stamp(), self.key, work.obs.episode_id, work.obs.step, self.agent_id, action,
+            wire.f32_bytes(q.numpy()), work.scope, sorted(work.timed_out), (time.monotonic() - work.started) * 1e3,
+            work.proposed, shield.sent_messages if shield else 0, shield.sent_bytes if shield else 0,
+            shield.last_round if shield else 0))
         if self.marker_pub is not None:
             self.marker_pub.publish(self._markers(work))
+
+    # --- the distributed shield's rounds (dcc_core.distributed_shield.ShieldAgent over the shield topic) ----
+    def _start_shield(self, work: StepWork) -> None:
+        obs, c = work.obs, self.shield_config
+        cell, goal = (int(obs.cell[0]), int(obs.cell[1])), (int(obs.goal[0]), int(obs.goal[1]))
+        fov_cells = {j: (cell[0] + dx, cell[1] + dy) for j, (dx, dy) in work.neighbours.items()}
+        fov_cells[self.agent_id] = cell
+        peers = [j for j, (dx, dy) in work.neighbours.items() if abs(dx) + abs(dy) <= 2]
+        work.shield = make_agent(self.shield_memory, cell, goal, obs.fov, work.q.numpy(), peers, fov_cells, False,
+                                 c.shield_flood_rounds, c.shield_commit_depth, frozenset(self.lost_peers))
+        work.phase = Phase.SHIELD
+        self._enter_shield_round(work, 1)
+        for msg in self.shield_early.pop((obs.episode_id, obs.step), []):
+            self.on_shield(msg)
+        self._advance_shield(work)
+
+    def _send_shield(self, work: StepWork, rnd: int, items: list) -> None:
+        if not items:
+            return
+        head, shield = self._stamp(), work.shield
+        for j, payload in items:
+            data = encode_payload(payload)
+            shield.count_sent(rnd, payload)
+            box = self._outbox(self.shield_out, ShieldMessage, shield_topic, j)
+            box.publisher.publish(wire.encode_shield(head, self.key, work.obs.episode_id, work.obs.step,
+                                                     self.agent_id, j, int(kind_of(payload)), rnd, data))
+
+    def _enter_shield_round(self, work: StepWork, rnd: int) -> None:
+        work.shield_round = rnd
+        shield = work.shield
+        if rnd <= shield.intent_round:
+            self._send_shield(work, rnd, shield.outbox(rnd))
+        self.wait_deadline = time.monotonic() + self.shield_config.shield_timeout_s
+        later, work.shield_later = work.shield_later, []
+        for msg in later:
+            self.on_shield(msg)
+
+    def _advance_shield(self, work: StepWork, timed_out: bool = False) -> None:
+        """Take the shield through as many rounds as what has arrived allows; ``timed_out``: the current round's
+        bounded wait has ended."""
+        shield = work.shield
+        while work.phase is Phase.SHIELD and work.shield_round <= shield.intent_round:
+            if shield.expected(work.shield_round) and not timed_out:
+                return
+            timed_out = False
+            shield.end_round(work.shield_round)
+            self._enter_shield_round(work, work.shield_round + 1)
+        if work.phase is not Phase.SHIELD:
+            return
+        if timed_out and not shield.settled:
+            shield.give_up()  # the occupant's commit did not come: stay
+        self._send_shield(work, shield.commit_round, shield.commits_due())
+        if shield.settled:
+            self._publish_action(work, step_action(shield.view.cell, shield.move), work.q)
+
+    def on_shield_cdr(self, data: bytes) -> None:
+        try:
+            msg = wire.decode_shield(data)
+        except wire.WireError as err:
+            self.drops.drop("malformed-shield", str(err))
+            return
+        self.on_shield(msg)
+
+    def on_shield(self, msg: wire.WireShield) -> None:
+        if not wire.mac_ok(self.key, msg.signed, msg.mac):
+            self.drops.drop("shield-bad-mac", f"claims sender {msg.sender_id}, episode {msg.episode_id}")
+            return
+        if msg.receiver_id != self.agent_id:
+            self.drops.drop("shield-wrong-receiver", f"receiver {msg.receiver_id}")
+            return
+        work = self.work
+        current = work.obs.step if work is not None else self.last_done_step
+        if msg.episode_id != self.episode_id or msg.step > current or (
+                work is not None and msg.step == current and work.phase in (Phase.REQUESTS, Phase.REPLIES)):
+            key = (msg.episode_id, msg.step)  # a neighbour ahead of us: keep a bounded buffer
+            if len(self.shield_early) < 4 and sum(map(len, self.shield_early.values())) < 1024:
+                self.shield_early.setdefault(key, []).append(msg)
+            else:
+                self.drops.drop("shield-too-early", f"episode {msg.episode_id} step {msg.step}")
+            return
+        if work is None or msg.step != work.obs.step or work.phase is not Phase.SHIELD:
+            self.drops.drop("shield-stale", f"episode {msg.episode_id} step {msg.step}")
+            return
+        if msg.sender_id not in work.neighbours:
+            self.drops.drop("shield-not-a-neighbour", f"sender {msg.sender_id}")
+            return
+        if msg.round > work.shield_round and work.shield_round <= work.shield.intent_round:
+            # A round ahead of ours (commits travel freely once our intent round is over).
+            if len(work.shield_later) < 256:
+                work.shield_later.append(msg)
+            return
+        try:
+            payload = decode_payload(msg.kind, msg.data)
+        except ValueError as err:
+            self.drops.drop("shield-bad-payload", f"sender {msg.sender_id}: {err}")
+            return
+        if not work.shield.receive(msg.round, msg.sender_id, payload):
+            self.drops.drop("shield-late-or-duplicate", f"sender {msg.sender_id}, round {msg.round}")
+            return
+        self.seen_shielders.add(msg.sender_id)
+        self._advance_shield(work)
 
     def on_commanded(self, msg: PoseArray) -> None:
         """The conflict-resolved next cells of all robots: drive ours to the centre of its own."""
@@ -473,13 +631,18 @@ class AgentNode(Node):
                     self.connect_waits += 1
                 return  # the watchdog looks again at its next tick
             self.wait_deadline = None
-            self._advance(timed_out=True)
+            if self.work.phase is Phase.SHIELD:
+                self._advance_shield(self.work, timed_out=True)
+            else:
+                self._advance(timed_out=True)
 
     def _unconnected(self, work: StepWork) -> set[int]:
         """The neighbours this phase still waits for whose channel to this agent is not proven. (Not the ROS
         graph: there a peer's publisher shows up before discovery has matched it with this agent's reader.)"""
         if work.phase is Phase.REQUESTS:
             missing, seen = set(work.neighbours) - work.heard, self.seen_requesters
+        elif work.phase is Phase.SHIELD:
+            missing, seen = work.shield.expected(work.shield_round), self.seen_shielders
         else:
             missing, seen = {j for j in work.scope if j not in work.replies}, self.seen_repliers
         return missing - self.lost_peers - seen

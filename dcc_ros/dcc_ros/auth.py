@@ -40,8 +40,13 @@ def _fields(kind: str, msg) -> bytes:  # noqa: ANN001 - any of the four protocol
         return b"R" + head + np.asarray(msg.message, dtype=np.float32).tobytes()
     if kind == "action":
         head = struct.pack("<IIHB", msg.episode_id, msg.step, msg.agent_id, msg.action)
+        shield = struct.pack("<b3xIIH", msg.proposed_action, msg.shield_messages, msg.shield_bytes,
+                             msg.shield_rounds)
         return (b"A" + head + np.asarray(msg.q_values, dtype=np.float32).tobytes()
-                + np.asarray(msg.requested_ids, dtype=np.uint16).tobytes())
+                + np.asarray(msg.requested_ids, dtype=np.uint16).tobytes() + shield)
+    if kind == "shield":
+        head = struct.pack("<IIHHBB", msg.episode_id, msg.step, msg.sender_id, msg.receiver_id, msg.kind, msg.round)
+        return b"S" + head + bytes(msg.data)
     head = struct.pack("<IIHiiiib", msg.episode_id, msg.step, msg.agent_id, msg.cell_x, msg.cell_y, msg.goal_x,
                        msg.goal_y, msg.previous_action)
     return (b"O" + head + bytes(msg.fov) + np.asarray(msg.neighbor_ids, dtype=np.uint16).tobytes()

@@ -1,8 +1,9 @@
 """`dcc_monitor`: counts the swarm's communication on the protocol topics themselves.
 
-Subscribes (raw CDR, so bytes are the bytes on the wire) to every agent's request and reply inbox and to
-the episode status. Per step it counts requests (a Request carrying a message), declines, replies,
-messages and bytes, writes one JSON line per step (`comm_steps.jsonl`, flushed per line) and publishes
+Subscribes (raw CDR, so bytes are the bytes on the wire) to every agent's request, reply and shield inbox
+and to the episode status. Per step it counts requests (a Request carrying a message), declines, replies,
+messages and bytes (DCC's two rounds), and the distributed shield's messages and bytes apart, writes one
+JSON line per step (`comm_steps.jsonl`, flushed per line) and publishes
 dcc_msgs/CommStats; at the end it writes `comm_pairs.csv` (per agent pair) and `monitor_summary.json`.
 With `bag_path` it also records the protocol topics to a rosbag2 (pure-Python `rosbags` writer) that
 `ros2 bag info/play` and Foxglove read: MCAP, as Jazzy's rosbag2 stores by default, or sqlite3
@@ -19,7 +20,7 @@ from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request
+from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request, ShieldMessage
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
@@ -28,7 +29,7 @@ from .auth import swarm_key
 from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
 from .runtime import run_node
-from .topics import COMM_STATS_TOPIC, STATUS_TOPIC, reply_topic, request_topic
+from .topics import COMM_STATS_TOPIC, STATUS_TOPIC, reply_topic, request_topic, shield_topic
 
 DRAIN_SETTLE_S = 0.5  # an ended episode closes when its requests are all counted and this long passed quietly,
 DRAIN_QUIET_S = 2.0  # or after this long without one of its messages,
@@ -44,6 +45,8 @@ class StepCounts:
     replies: int = 0
     messages: int = 0
     bytes: int = 0
+    shield_messages: int = 0
+    shield_bytes: int = 0
     pairs: list[list[int]] = field(default_factory=list)
     late: bool = False
 
@@ -59,7 +62,7 @@ def msg_definitions_dir() -> Path:
 
 
 BAG_STORAGES = ("mcap", "sqlite3")
-WIRE_DECODERS = {Request: wire.decode_request, Reply: wire.decode_reply}
+WIRE_DECODERS = {Request: wire.decode_request, Reply: wire.decode_reply, ShieldMessage: wire.decode_shield}
 
 
 class BagRecorder:
@@ -135,6 +138,7 @@ class MonitorNode(Node):
             req_t, rep_t = request_topic(i), reply_topic(i)
             self.create_subscription(Request, req_t, lambda d, t=req_t: self.on_request(t, d), qos, raw=True)
             self.create_subscription(Reply, rep_t, lambda d, t=rep_t: self.on_reply(t, d), qos, raw=True)
+            self.create_subscription(ShieldMessage, shield_topic(i), self.on_shield, qos, raw=True)
         self.create_subscription(EpisodeStatus, STATUS_TOPIC, self.on_status, LATCHED_QOS, raw=True)
         self.stats_pub = self.create_publisher(CommStats, COMM_STATS_TOPIC, EVENT_QOS)
         self.create_timer(0.1, self.check_drains)
@@ -168,7 +172,7 @@ class MonitorNode(Node):
             self.rejected[f"{kind}-after-its-episode-closed"] += 1
             return False
         self.last_message[msg.episode_id] = time.monotonic()
-        ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id)
+        ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id, getattr(msg, "round", 0))
         if ident in self.seen:
             self.rejected[f"{kind}-duplicate"] += 1
             return False
@@ -193,6 +197,18 @@ class MonitorNode(Node):
         if msg is not None:
             self._counts(msg.episode_id, msg.step).replies += 1
             self.pair_counts[(msg.receiver_id, msg.sender_id)]["replies"] += 1  # keyed (requester, receiver)
+
+    def on_shield(self, data: bytes) -> None:
+        """The distributed shield's messages: counted apart from DCC's request and reply rounds."""
+        try:
+            msg = wire.decode_shield(data)
+        except wire.WireError:
+            self.malformed += 1
+            return
+        if self._genuine("shield", msg):
+            c = self._counts(msg.episode_id, msg.step)
+            c.shield_messages += 1
+            c.shield_bytes += len(data)
 
     def _intake(self, topic: str, data: bytes, msg_type: type, kind: str):  # noqa: ANN202
         """Decode a protocol message; if it is genuine, count its bytes (per step and per pair) and return it."""
@@ -241,7 +257,7 @@ class MonitorNode(Node):
             c = self.steps.pop(key)
             c.pairs.sort()
             ep = self.episodes[c.episode]
-            for name in ("requests", "declines", "replies", "messages", "bytes"):
+            for name in ("requests", "declines", "replies", "messages", "bytes", "shield_messages", "shield_bytes"):
                 value = getattr(c, name)
                 self.totals[name] += value
                 ep[name] += value

@@ -24,8 +24,14 @@ from rclpy.executors import Executor
 from rclpy.node import Node
 from std_msgs.msg import Bool
 
-from dcc_core.grid import NUM_ACTIONS, STAY
-from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, ShieldConfig
+from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY
+from dcc_core.shield import (
+    DEFAULT_RESCUE_AFTER,
+    DEFAULT_RESCUE_STEPS,
+    DEFAULT_STALL_STEPS,
+    CSPIBTShield,
+    ShieldConfig,
+)
 from dcc_core.trace import TraceWriter
 from dcc_core.world import MAPFWorld, fov_neighbours
 
@@ -68,6 +74,12 @@ class EpisodeRecord:
     start_wait_s: float = 0.0
     start_phases: dict[str, float] = field(default_factory=dict)  # seconds until each start condition held
     dropped: dict[str, int] = field(default_factory=dict)
+    # The distributed shield: the agents' own traffic, and the audit of what they agreed (must stay 0).
+    shield_messages: int = 0
+    shield_bytes: int = 0
+    shield_rounds: list[int] = field(default_factory=list)  # per step, the most any agent used
+    conflicts: int = 0
+    conflict_log: list[dict] = field(default_factory=list)  # the first conflicts: step, agents, cells
     finished: bool = False  # false: the simulator was stopped mid-episode (the record ends at `steps`)
 
 
@@ -99,6 +111,7 @@ class SimConfig:
     pose_source: str = "grid"
     robot_deadline_s: float = 30.0
     # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.shield).
+    # "distributed": the agents agree on their moves themselves; the simulator applies and audits them.
     shield: str = "none"
     shield_stall_steps: int = DEFAULT_STALL_STEPS
     shield_top_priority: bool = False
@@ -137,7 +150,8 @@ class SimNode(Node):
         self.robot_deadline = c.robot_deadline_s
         self.shield_config = ShieldConfig(c.shield, c.shield_stall_steps, c.shield_top_priority,
                                           c.shield_rescue_after, c.shield_rescue_steps)
-        self.shield = self.shield_config.make(grid, goals, self.world.goal_distances)
+        self.distributed = c.shield == "distributed"
+        self.shield = self._central_shield()
         self.robot_cells: dict[int, tuple[int, int]] = {}
         self.driving_since: float | None = None
 
@@ -179,6 +193,13 @@ class SimNode(Node):
         self._status(EpisodeStatus.STARTING)
         self.get_logger().info(f"{self.n} agents on {grid.shape[0]}x{grid.shape[1]}, case {self.case}; "
                                "waiting for the agents")
+
+    def _central_shield(self) -> CSPIBTShield | None:
+        """The shield this node runs itself: the central one, or none (no shield, or the agents' own)."""
+        if self.distributed:
+            return None
+        grid, _, goals = self.instance
+        return self.shield_config.make(grid, goals, self.world.goal_distances)
 
     # --- start-up: wait until every agent (and its peers) are matched -------------------------------
     def unmatched(self) -> dict[str, list[int]]:
@@ -223,7 +244,7 @@ class SimNode(Node):
     def start_episode(self, start_wait_s: float = 0.0) -> None:
         grid, starts, goals = self.instance
         self.world = MAPFWorld(grid, starts, goals, max_steps=self.world.max_steps)
-        self.shield = self.shield_config.make(grid, goals, self.world.goal_distances)  # fresh priorities
+        self.shield = self._central_shield()  # fresh priorities
         if self.pose_source == "robots":
             measured = np.array([self.robot_cells[i] for i in range(self.n)], dtype=np.int64)
             if not np.array_equal(measured, starts):
@@ -308,6 +329,8 @@ class SimNode(Node):
         q = np.zeros((self.n, NUM_ACTIONS), dtype=np.float32)  # the shield's preferences (the agents' Q values)
         requests: list[tuple[int, int]] = []
         missing: list[int] = []
+        agreed = np.full(self.n, STAY, dtype=np.int64)  # distributed: the policies' own actions, for the trace
+        rounds = 0
         for i in range(self.n):
             msg = self.actions.get(i)
             if msg is None:
@@ -324,13 +347,23 @@ class SimNode(Node):
                 q[i] = msg.q_values  # checked on arrival: 5 finite values
             requests += [(i, int(j)) for j in msg.requested_ids]
             rec.agent_timeouts += len(msg.timed_out_ids)
+            if self.distributed:
+                agreed[i] = msg.proposed_action if 0 <= msg.proposed_action < NUM_ACTIONS else msg.action
+                rec.shield_messages += msg.shield_messages
+                rec.shield_bytes += msg.shield_bytes
+                rounds = max(rounds, msg.shield_rounds)
         requests.sort()
         positions_before = w.positions.copy()
         proposed = None
         if self.shield is not None:  # agents without an action stay and cannot be pushed: obstacles to others
             pinned = np.isin(np.arange(self.n), missing)
             proposed, actions = actions, self.shield(positions_before, q, actions, pinned=pinned)
+        if self.distributed:
+            proposed = agreed
+            rec.shield_rounds.append(rounds)
         result = w.step(actions)
+        if self.distributed and result.collided.any():
+            self._audit(positions_before, actions, result.collided)
         self.trace.write(self.case, w.t - 1, positions_before, actions, result.rewards, requests, proposed)
         rec.steps = w.t
         rec.requests += len(requests)
@@ -349,6 +382,18 @@ class SimNode(Node):
             self.check_arrivals()
         else:
             self.publish_step()
+
+    def _audit(self, before: np.ndarray, actions: np.ndarray, collided: np.ndarray) -> None:
+        """The agents agreed on moves that conflict: the world's rule kept them in place; count and log it."""
+        rec = self.record
+        assert rec is not None
+        agents = np.flatnonzero(collided).tolist()
+        rec.conflicts += len(agents)
+        cells = (before + ACTIONS[actions])[agents].tolist()
+        if len(rec.conflict_log) < 100:
+            rec.conflict_log.append({"step": self.world.t - 1, "agents": agents, "cells": cells})
+        self.get_logger().error(f"step {self.world.t - 1}: agreed moves of agents {agents} conflict (cells {cells}); "
+                                "they stay")
 
     # --- real-robot pose source ------------------------------------------------------------------------
     def on_robot_pose(self, agent: int, msg: PoseStamped) -> None:

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import yaml
 
+from dcc_core.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
 from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
 from dcc_ros.auth import SWARM_KEY_ENV
@@ -186,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fake-robots", action="store_true",
                     help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
     ap.add_argument("--shield", choices=list(SHIELDS), default=sim["shield"],
-                    help="the simulator's conflict rule: cs-pibt over the agents' Q values (default none)")
+                    help="cs-pibt: the simulator's conflict rule becomes CS-PIBT over the agents' Q values; "
+                         "distributed: the agents agree on their moves among themselves (default none)")
     ap.add_argument("--shield-stall-steps", type=int, default=DEFAULT_STALL_STEPS,
                     help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's order")
     ap.add_argument("--shield-top-priority", action="store_true",
@@ -196,6 +198,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "plan for a few steps (0: never)")
     ap.add_argument("--shield-rescue-steps", type=int, default=DEFAULT_RESCUE_STEPS,
                     help="cs-pibt: steps of the expert's plan one rescue executes")
+    ap.add_argument("--shield-flood-rounds", type=int, default=DEFAULT_FLOOD_ROUNDS,
+                    help="distributed: announce rounds (hops of neighbours an agent plans with)")
+    ap.add_argument("--shield-commit-depth", type=int, default=DEFAULT_COMMIT_DEPTH,
+                    help="distributed: the longest chain of commits")
+    ap.add_argument("--shield-timeout", type=float, default=agents["shield_timeout_s"],
+                    help="distributed: bounded wait of each shield round, seconds")
     ap.add_argument("--no-auth", action="store_true",
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
     ap.add_argument("--executor", choices=list(EXECUTORS), default=sim["executor"],
@@ -268,7 +276,10 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
               "best_effort": args.best_effort, "publish_markers": args.markers,
               "inject_drop_rate": args.inject_drop_rate, "inject_delay_s": args.inject_delay, "inject_seed": args.seed,
-              "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots"}
+              "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots",
+              "shield": "distributed" if args.shield == "distributed" else "none",
+              "shield_stall_steps": args.shield_stall_steps, "shield_flood_rounds": args.shield_flood_rounds,
+              "shield_commit_depth": args.shield_commit_depth, "shield_timeout_s": args.shield_timeout}
     # Pose noise of the simulated robots in proportion to the cell (the default is for 1 m cells).
     robots = {**defaults[FAKE_ROBOTS], "num_agents": n, "seed": args.seed,
               "noise_std": defaults[FAKE_ROBOTS]["noise_std"] * getattr(args, "resolution", 1.0)}
@@ -313,6 +324,18 @@ def start_failure_text(report: dict) -> str:
             f"never matched ({detail})")
 
 
+def _shield_traffic(ep: dict) -> dict:
+    """The distributed shield's messages per step (the agents' own counts, summed by the simulator)."""
+    rounds = ep.get("shield_rounds") or []
+    if not rounds:
+        return {}
+    steps = len(rounds)
+    return {"shield_messages_per_step": ep["shield_messages"] / steps,
+            "shield_bytes_per_step": ep["shield_bytes"] / steps,
+            "shield_rounds_mean": statistics.fmean(rounds),
+            "shield_rounds_p99": statistics.quantiles(rounds, n=100)[-1] if steps > 1 else float(rounds[0])}
+
+
 def summarize(out: Path, started: float) -> dict:
     episodes = read_episode_records(out)
     monitor_file = out / "monitor_summary.json"
@@ -334,6 +357,9 @@ def summarize(out: Path, started: float) -> dict:
             "step_time_ms": {"median": statistics.median(times),
                              "p95": statistics.quantiles(times, n=20)[-1] if len(times) > 1 else times[0]},
             "start_wait_s": ep["start_wait_s"], "start_phases": ep.get("start_phases", {}),
+            "conflicts": ep.get("conflicts", 0), **_shield_traffic(ep),
+            **({"monitor_shield_messages": counted.get("shield_messages", 0),
+                "monitor_shield_bytes": counted.get("shield_bytes", 0)} if ep.get("shield_rounds") else {}),
         })
     summary = dict(rows[-1]) if rows else {"success": False, "steps": 0, "requests": 0, "messages": 0,
                                            "bytes": 0, "timeouts": 0, "lost_agents": [],
@@ -635,6 +661,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.shield_stall_steps < 0:
         print(f"dcc-swarm: --shield-stall-steps must be >= 0, got {args.shield_stall_steps}", file=sys.stderr)
+        return 2
+    if args.shield_flood_rounds < 1 or args.shield_commit_depth < 1 or args.shield_timeout <= 0:
+        print(f"dcc-swarm: --shield-flood-rounds and --shield-commit-depth must be >= 1 and --shield-timeout > 0, "
+              f"got {args.shield_flood_rounds}, {args.shield_commit_depth} and {args.shield_timeout}", file=sys.stderr)
         return 2
     if args.shield_rescue_after < 0 or args.shield_rescue_steps < 1:
         print(f"dcc-swarm: --shield-rescue-after must be >= 0 and --shield-rescue-steps >= 1, got "

@@ -32,6 +32,11 @@ def reply_topic(agent_id: int) -> str:
     return f"{agent_ns(agent_id)}/dcc/reply"
 
 
+def shield_topic(agent_id: int) -> str:
+    """The inbox of the distributed shield's rounds: only `agent_id` subscribes to it."""
+    return f"{agent_ns(agent_id)}/dcc/shield"
+
+
 def ready_topic(agent_id: int) -> str:
     """std_msgs/Bool, latched: true once every endpoint of the agent is matched (the start barrier)."""
     return f"{agent_ns(agent_id)}/dcc/ready"

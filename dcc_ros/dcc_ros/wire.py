@@ -36,6 +36,8 @@ _ACT = struct.Struct("<IIHB")  # episode_id, step, agent_id, action (11 bytes)
 _OBS_IDS = struct.Struct("<IIH")  # episode_id, step, agent_id (10 bytes)
 _OBS_CELLS = struct.Struct("<iiiib")  # cell_x, cell_y, goal_x, goal_y, previous_action (17 bytes)
 _F32 = struct.Struct("<f")
+_ACT_SHIELD = struct.Struct("<b3xIIH")  # proposed_action, shield_messages, shield_bytes, shield_rounds (15 bytes)
+_SHIELD = struct.Struct("<IIHHBB")  # episode_id, step, sender_id, receiver_id, kind, round (14 bytes)
 _MAC_SEQ = _U32.pack(MAC_SIZE)
 _NO_MAC = _U32.pack(0)
 
@@ -89,15 +91,26 @@ def _pad4(n: int) -> bytes:
 
 
 def encode_action(head: bytes, key: bytes | None, episode_id: int, step: int, agent_id: int, action: int,
-                  q_values: bytes, requested_ids: list[int], timed_out_ids: list[int], compute_ms: float) -> bytes:
+                  q_values: bytes, requested_ids: list[int], timed_out_ids: list[int], compute_ms: float,
+                  proposed_action: int = -1, shield_messages: int = 0, shield_bytes: int = 0,
+                  shield_rounds: int = 0) -> bytes:
     """A dcc_msgs/Action; `q_values` the float32 Q values' bytes."""
     fields = _ACT.pack(episode_id, step, agent_id, action)
     requested = struct.pack(f"<{len(requested_ids)}H", *requested_ids)
     timed_out = struct.pack(f"<{len(timed_out_ids)}H", *timed_out_ids)
+    shield = _ACT_SHIELD.pack(proposed_action, shield_messages, shield_bytes, shield_rounds)
     return b"".join((head, fields, b"\x00", _U32.pack(len(q_values) // 4), q_values,
                      _U32.pack(len(requested_ids)), requested, _pad4(len(requested)),
                      _U32.pack(len(timed_out_ids)), timed_out, _pad4(len(timed_out)), _F32.pack(compute_ms),
-                     sign_fields(key, b"A" + fields + q_values + requested)))
+                     shield, b"\x00\x00",
+                     sign_fields(key, b"A" + fields + q_values + requested + shield)))
+
+
+def encode_shield(head: bytes, key: bytes | None, episode_id: int, step: int, sender_id: int, receiver_id: int,
+                  kind: int, rnd: int, data: bytes) -> bytes:
+    """A dcc_msgs/ShieldMessage; `data` from `dcc_core.distributed_shield.encode_payload`."""
+    fields = _SHIELD.pack(episode_id, step, sender_id, receiver_id, kind, rnd)
+    return b"".join((head, fields, b"\x00\x00", _seq(data), sign_fields(key, b"S" + fields + data)))
 
 
 def _seq(data: bytes, itemsize: int = 1) -> bytes:
@@ -187,8 +200,37 @@ class WireAction:
     requested_ids: np.ndarray  # uint16
     timed_out_ids: np.ndarray  # uint16
     compute_ms: float
+    proposed_action: int
+    shield_messages: int
+    shield_bytes: int
+    shield_rounds: int
     signed: bytes
     mac: bytes
+
+
+@dataclass(slots=True)
+class WireShield:
+    episode_id: int
+    step: int
+    sender_id: int
+    receiver_id: int
+    kind: int
+    round: int
+    data: bytes
+    signed: bytes
+    mac: bytes
+
+
+def decode_shield(data: bytes) -> WireShield:
+    pos = _body(data)
+    if pos + 14 > len(data):
+        raise WireError("truncated")
+    fields = data[pos:pos + 14]
+    episode_id, step, sender, receiver, kind, rnd = _SHIELD.unpack(fields)
+    _, start, end = _seq_at(data, pos + 14, 1)
+    payload = data[start:end]
+    return WireShield(episode_id, step, sender, receiver, kind, rnd, payload, b"S" + fields + payload,
+                      _mac_at(data, end))
 
 
 def decode_request(data: bytes) -> WireRequest:
@@ -230,10 +272,15 @@ def decode_action(data: bytes) -> WireAction:
     if pos + 4 > len(data):
         raise WireError("truncated")
     (compute_ms,) = _F32.unpack_from(data, pos)
+    if pos + 4 + _ACT_SHIELD.size > len(data):
+        raise WireError("truncated")
+    proposed, messages, nbytes, rounds = _ACT_SHIELD.unpack_from(data, pos + 4)
+    shield = _ACT_SHIELD.pack(proposed, messages, nbytes, rounds)  # with zero padding, as the signer packs it
     q, requested = data[q0:q1], data[r0:r1]
     return WireAction(episode_id, step, agent_id, action, np.frombuffer(q, dtype="<f4"),
                       np.frombuffer(requested, dtype="<u2"), np.frombuffer(data[t0:t1], dtype="<u2"), compute_ms,
-                      b"A" + fields + q + requested, _mac_at(data, pos + 4))
+                      proposed, messages, nbytes, rounds, b"A" + fields + q + requested + shield,
+                      _mac_at(data, pos + 4 + _ACT_SHIELD.size))
 
 
 @dataclass(slots=True)

@@ -20,5 +20,12 @@ uint16[] timed_out_ids
 # Wall time the agent spent on this step, from observation received to action sent.
 float32 compute_ms
 
+# With the distributed shield: the policy's own action (`action` is the one the agents agreed on; -1 without
+# that shield), and this agent's shield traffic of the step (messages and data bytes sent, rounds used).
+int8 proposed_action -1
+uint32 shield_messages
+uint32 shield_bytes
+uint16 shield_rounds
+
 # HMAC-SHA256 (first 16 bytes) of the fields above under the swarm key; empty when authentication is off.
 uint8[] mac

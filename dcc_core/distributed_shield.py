@@ -1,0 +1,652 @@
+"""The distributed shield: agents agree on a conflict-free joint move among themselves, over messages.
+
+After ``decide`` each agent has its Q values. The central shield (``dcc_core.shield``) turns all of them into
+one joint move in one place; here every agent does its own part, talking only to the agents that could claim
+the same cells this step: those within Manhattan distance 2 (all inside each other's field of view).
+
+Per step, in rounds (``ShieldAgent`` is one agent's state machine; ``run_rounds`` plays all of them in one
+process with injectable message faults; the ROS agents drive the same state machine over topics):
+
+1. **Announce** (``flood_rounds`` rounds, default 2). Round 1: each agent sends its view (cell, priority,
+   candidate cells best first, the ids of its own distance-2 neighbours) to every distance-2 neighbour. Each
+   later round forwards the views learnt in the round before. After them an agent knows every agent within
+   ``flood_rounds`` hops of the conflict graph.
+2. **Plan.** Each agent runs CS-PIBT (PIBT's push with priority inheritance over the candidates, then
+   every agent keeps its top choice where it is free) over the agents it knows; agents it sees in its field of
+   view but knows nothing about stand still and cannot be pushed. Its own cell in that plan is its *intent*.
+   Two agents in different connected parts of the conflict graph can never claim one cell or swap, so when an
+   agent knows its whole part the plan is exactly the central CS-PIBT's there.
+3. **Intent** (1 round): each agent sends its intent to every distance-2 neighbour.
+4. **Commit** (event driven, chains up to ``commit_depth`` long). A move into cell ``u`` is committed only if
+   every other agent that could claim ``u`` has sent an intent that is not ``u``, and, when ``u`` is occupied,
+   its occupant has committed a move to a cell other than ours. A move into a free cell commits at depth 1,
+   behind a depth-``d`` commit at depth ``d + 1``. An agent that cannot commit (a conflicting or missing
+   intent, its occupant stays, a cycle, a chain too long, a bounded wait that ran out) stays, and tells the
+   agents that intended its cell. A commit is final.
+
+What is guaranteed: a stay never collides (nobody enters a cell without its occupant's commit to leave it), two
+committed moves never share a cell (each saw the other's intent), and never swap (the commit names the target).
+So a lost, late, duplicated or forged message can only make agents stay. Not guaranteed: that a crowd larger
+than ``flood_rounds`` hops plans as the central shield would (plans that disagree end in stays), and rotations
+(a cycle of moves, e.g. four agents around a 2x2 block) always freeze.
+
+Priorities, the stall rule and livelock breaking are kept by each agent (``ShieldMemory``): a priority that
+grows by one per step off the goal (PIBT's rule, back to a per-agent fraction on the goal); the distance to the
+goal tracked from the observation's heuristic channels (every move changes the BFS distance by one); an agent
+no closer to its goal than ``stall_steps`` steps ago ranks its candidates by distance instead of by Q value.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from dcc_core.grid import ACTIONS, FOV_RADIUS, NUM_ACTIONS, STAY
+
+__all__ = [
+    "DEFAULT_COMMIT_DEPTH",
+    "DEFAULT_FLOOD_ROUNDS",
+    "Commit",
+    "DistributedShield",
+    "Fault",
+    "Intent",
+    "Kind",
+    "RoundStats",
+    "ShieldAgent",
+    "ShieldMemory",
+    "ShieldView",
+    "candidate_cells",
+    "decode_payload",
+    "encode_payload",
+    "kind_of",
+    "local_cs_pibt",
+    "run_rounds",
+    "step_action",
+]
+
+Cell = tuple[int, int]
+DEFAULT_FLOOD_ROUNDS = 2
+DEFAULT_COMMIT_DEPTH = 16
+CONFLICT_RADIUS = 2  # Manhattan: two agents farther apart can neither claim one cell nor swap
+_GOLDEN = 0.6180339887498949
+
+
+def _manhattan(a: Cell, b: Cell) -> int:
+    return abs(a[0] - b[0]) + abs(a[1] - b[1])
+
+
+@dataclass(frozen=True)
+class ShieldView:
+    """What one agent announces about itself."""
+
+    agent: int
+    cell: Cell
+    priority: float
+    candidates: tuple[Cell, ...]  # next cells, best first; a pinned agent's only one is its own cell
+    neighbours: tuple[int, ...]  # its agents within Manhattan distance 2, ascending
+
+
+@dataclass(frozen=True)
+class Intent:
+    cell: Cell
+
+
+@dataclass(frozen=True)
+class Commit:
+    cell: Cell | None  # None: stays
+    depth: int = 0
+
+
+class Kind(IntEnum):
+    """A shield message's kind (the ``kind`` field of ``dcc_msgs/ShieldMessage``)."""
+
+    ANNOUNCE = 0
+    INTENT = 1
+    COMMIT = 2
+
+
+Payload = tuple[ShieldView, ...] | Intent | Commit
+
+
+# --- the plan: CS-PIBT over the agents one knows -------------------------------------------------------
+
+
+def local_cs_pibt(views: Mapping[int, ShieldView], fixed: Iterable[tuple[int, Cell]] = ()) -> dict[int, Cell]:
+    """CS-PIBT over ``views``: each agent's next cell, no vertex and no swap conflict.
+
+    ``fixed``: agents that stay where they are and cannot be pushed (agents seen but not known, pinned ones).
+    PIBT's push exactly as ``dcc_core.expert.PIBT.step`` runs it with given preferences (priority order,
+    ties to the lower id), then each agent's top choice wherever the others' moves leave it free, as
+    ``dcc_core.shield`` does; so over a whole connected part of the conflict graph this equals ``cs_pibt``.
+    """
+    occ_now: dict[Cell, int] = {v.cell: i for i, v in views.items()}
+    occ_next: dict[Cell, int] = {}
+    nxt: dict[int, Cell] = {}
+    cell_of = {i: v.cell for i, v in views.items()}
+    for i, c in fixed:
+        occ_now[c] = i
+        occ_next[c] = i
+        nxt[i] = c
+        cell_of[i] = c
+
+    def push(i: int) -> bool:
+        v = cell_of[i]
+        for u in views[i].candidates:
+            if u in occ_next:
+                continue  # vertex conflict
+            k = occ_now.get(u, -1)
+            if k >= 0 and nxt.get(k) == v:
+                continue  # swap with an agent that already moves into our cell
+            occ_next[u] = i
+            nxt[i] = u
+            if k >= 0 and k != i and k not in nxt and not push(k):
+                continue  # the occupant could not leave: try our next candidate
+            return True
+        occ_next[v] = i  # nowhere to go: stay (this may take back a cell reserved for us by a failed parent)
+        nxt[i] = v
+        return False
+
+    order = sorted(views, key=lambda i: (-views[i].priority, i))
+    for i in order:
+        if i not in nxt:
+            push(i)
+    # Keep top choices (see dcc_core.shield._keep_top_choices), repeated until nothing changes.
+    owner = {u: i for i, u in nxt.items()}
+    changed = True
+    while changed:
+        changed = False
+        for i in order:
+            u, v = views[i].candidates[0], cell_of[i]
+            if nxt[i] == u:
+                continue
+            k = occ_now.get(u, -1)
+            if u in owner or (k >= 0 and nxt.get(k) == v):
+                continue
+            del owner[nxt[i]]
+            owner[u] = i
+            nxt[i] = u
+            changed = True
+    return {i: nxt[i] for i in views}
+
+
+# --- what each agent keeps from step to step --------------------------------------------------------
+
+
+def _fov_index(dx: int, dy: int) -> tuple[int, int]:
+    return FOV_RADIUS + dx, FOV_RADIUS + dy
+
+
+def candidate_cells(cell: Cell, goal: Cell, fov: np.ndarray, q_values: np.ndarray | None,
+                    distance_order: bool = False) -> tuple[Cell, ...]:
+    """An agent's next cells, best first, from its own observation: its Q order (ties by action order), or the
+    order of its distance to the goal (closer first, then staying, then farther; ties by action order).
+
+    A neighbouring cell is a move only if it is free and on the map: its obstacle channel is 0 and it is the goal
+    or lowers the distance somewhere (every free cell of the goal's component but the goal does; off-map cells
+    read 0 in every channel)."""
+    fov = np.asarray(fov, dtype=bool)
+    rows: list[tuple[float, int, Cell]] = []
+    for a, (dx, dy) in enumerate(ACTIONS.tolist()):
+        u = (cell[0] + dx, cell[1] + dy)
+        if a != STAY:
+            fx, fy = _fov_index(dx, dy)
+            if fov[1, fx, fy] or not (u == goal or fov[2:6, fx, fy].any()):
+                continue
+        if distance_order:
+            key = 0.0 if a == STAY else (-1.0 if fov[2 + a, FOV_RADIUS, FOV_RADIUS] else 1.0)
+        else:
+            key = -float(q_values[a]) if q_values is not None else 0.0
+        rows.append((key, a, u))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    return tuple(u for _, _, u in rows)
+
+
+class ShieldMemory:
+    """One agent's shield state along an episode: its priority and its distance to the goal over time.
+
+    The priority is PIBT's: +1 per step off the goal, back to the agent's own fraction on it (a fixed, distinct
+    fraction per id, so priorities never tie). The distance is tracked relative to the start from the
+    observation's heuristic channels: a step in a direction whose channel is set lowers it by one, any other
+    move raises it by one. ``stalled``: no closer to the goal than ``stall_steps`` steps ago (and off it).
+    """
+
+    def __init__(self, agent: int, stall_steps: int) -> None:
+        self.agent = agent
+        self.stall_steps = stall_steps
+        self.fraction = (agent * _GOLDEN) % 1.0
+        self.priority: float | None = None
+        self.distance = 0  # relative to the start
+        self.history: deque[int] = deque(maxlen=stall_steps + 1)
+        self._cell: Cell | None = None
+        self._bits: tuple[bool, ...] = ()
+        self.on_goal = False
+
+    def observe(self, cell: Cell, goal: Cell, fov: np.ndarray) -> None:
+        """Take this step's observation (call once per step, before ``view``)."""
+        self.on_goal = cell == goal
+        if self.priority is None:
+            self.priority = self.fraction
+        else:
+            self.priority = self.fraction if self.on_goal else self.priority + 1.0
+        if self._cell is not None and cell != self._cell:
+            delta = (cell[0] - self._cell[0], cell[1] - self._cell[1])
+            moves = [tuple(a) for a in ACTIONS.tolist()[:STAY]]
+            if delta in moves:
+                self.distance += -1 if self._bits[moves.index(delta)] else 1
+            else:  # moved by more than one cell (a robot's pose): the history no longer compares
+                self.history.clear()
+        self._cell = cell
+        self._bits = tuple(bool(b) for b in np.asarray(fov, dtype=bool)[2:6, FOV_RADIUS, FOV_RADIUS])
+        self.history.append(0 if self.on_goal else self.distance)
+
+    @property
+    def stalled(self) -> bool:
+        return (self.stall_steps > 0 and not self.on_goal and len(self.history) > self.stall_steps
+                and self.history[-1] >= self.history[0])
+
+
+# --- one agent's rounds ---------------------------------------------------------------------------------
+
+
+@dataclass
+class RoundStats:
+    """Messages of one step (all agents)."""
+
+    messages: int = 0
+    bytes: int = 0
+    rounds: int = 0  # rounds until the last agent's move was settled (announce + intent + commit depth)
+
+
+_VIEW = struct.Struct("<Hiidb")  # agent, cell, priority, number of candidates
+_CELL = struct.Struct("<ii")
+_COMMIT = struct.Struct("<?iiB")  # moves, cell, depth
+
+
+def kind_of(payload: Payload) -> Kind:
+    return Kind.ANNOUNCE if isinstance(payload, tuple) else Kind.INTENT if isinstance(payload, Intent) else Kind.COMMIT
+
+
+def encode_payload(payload: Payload) -> bytes:
+    """A payload's bytes (the ``data`` of ``dcc_msgs/ShieldMessage``)."""
+    if isinstance(payload, Intent):
+        return _CELL.pack(*payload.cell)
+    if isinstance(payload, Commit):
+        cell = payload.cell if payload.cell is not None else (0, 0)
+        return _COMMIT.pack(payload.cell is not None, *cell, payload.depth)
+    parts = [struct.pack("<B", len(payload))]
+    for v in payload:
+        parts.append(_VIEW.pack(v.agent, *v.cell, v.priority, len(v.candidates)))
+        parts += [_CELL.pack(*c) for c in v.candidates]
+        parts.append(struct.pack(f"<B{len(v.neighbours)}H", len(v.neighbours), *v.neighbours))
+    return b"".join(parts)
+
+
+def decode_payload(kind: int, data: bytes) -> Payload:
+    """The inverse of ``encode_payload``; ValueError on bytes that are not a payload of that kind."""
+    try:
+        if kind == Kind.INTENT:
+            if len(data) != _CELL.size:
+                raise ValueError(f"an intent is {_CELL.size} bytes, got {len(data)}")
+            return Intent(_CELL.unpack(data))
+        if kind == Kind.COMMIT:
+            if len(data) != _COMMIT.size:
+                raise ValueError(f"a commit is {_COMMIT.size} bytes, got {len(data)}")
+            moves, x, y, depth = _COMMIT.unpack(data)
+            return Commit((x, y) if moves else None, depth)
+        if kind != Kind.ANNOUNCE:
+            raise ValueError(f"unknown kind {kind}")
+        (count,), pos, views = struct.unpack_from("<B", data), 1, []
+        for _ in range(count):
+            agent, x, y, priority, nc = _VIEW.unpack_from(data, pos)
+            pos += _VIEW.size
+            if not 1 <= nc <= NUM_ACTIONS or not np.isfinite(priority):
+                raise ValueError(f"view of agent {agent}: {nc} candidates, priority {priority}")
+            cands = tuple(_CELL.unpack_from(data, pos + k * _CELL.size) for k in range(nc))
+            pos += nc * _CELL.size
+            (nn,) = struct.unpack_from("<B", data, pos)
+            nbs = struct.unpack_from(f"<{nn}H", data, pos + 1)
+            pos += 1 + 2 * nn
+            if any(_manhattan(c, (x, y)) > 1 for c in cands):
+                raise ValueError(f"view of agent {agent}: a candidate is not a neighbouring cell")
+            views.append(ShieldView(agent, (x, y), priority, cands, tuple(nbs)))
+        if pos != len(data):
+            raise ValueError(f"{len(data) - pos} bytes after the views")
+        return tuple(views)
+    except struct.error as err:
+        raise ValueError(f"truncated shield payload: {err}") from None
+
+
+def payload_size(payload: Payload) -> int:
+    """Bytes of a payload on the wire (its ``data``; the message's header and ids come on top)."""
+    return len(encode_payload(payload))
+
+
+@dataclass
+class ShieldAgent:
+    """One agent's distributed-shield state machine for one step.
+
+    ``fov_cells``: every agent in the field of view and its cell (from the observation). ``view``: this
+    agent's own announcement. The driver calls ``outbox(round)`` for what to send in that round, ``receive``
+    for each message that arrives, and ``end_round(round)`` once a round's messages are in (or its wait ran
+    out); commits go out from ``commits_due()`` as soon as they are made. ``move`` is the final cell.
+    """
+
+    view: ShieldView
+    fov_cells: Mapping[int, Cell]
+    flood_rounds: int = DEFAULT_FLOOD_ROUNDS
+    commit_depth: int = DEFAULT_COMMIT_DEPTH
+    pinned: bool = False
+    lost: frozenset[int] = frozenset()  # agents nobody waits for (declared lost: they stand still)
+    known: dict[int, ShieldView] = field(default_factory=dict)
+    fresh: list[ShieldView] = field(default_factory=list)  # views learnt in the last announce round
+    learnt: list[ShieldView] = field(default_factory=list)  # views learnt in the current announce round
+    ended: int = 0  # the last announce or intent round that is over
+    intents: dict[int, Cell] = field(default_factory=dict)
+    intent: Cell | None = None
+    commit: Commit | None = None  # this agent's, once made
+    occupant_commit: Commit | None = None
+    waiters: set[int] = field(default_factory=set)  # agents that intend our cell: they wait for our commit
+    heard: dict[int, set[int]] = field(default_factory=dict)  # round -> senders heard
+    commit_round: int = 0  # the round this agent's commit goes out in
+    sent_messages: int = 0
+    sent_bytes: int = 0
+    last_round: int = 0  # the last round this agent sent a message in
+    _sent_commit: bool = False
+
+    def __post_init__(self) -> None:
+        self.known[self.view.agent] = self.view
+        self.fresh = [self.view]
+        for j in self.lost:  # a lost agent stands still: its intent is its cell
+            if j in self.fov_cells:
+                self.intents[j] = self.fov_cells[j]
+
+    @property
+    def agent(self) -> int:
+        return self.view.agent
+
+    @property
+    def peers(self) -> tuple[int, ...]:
+        """The agents this one exchanges announce and intent messages with (distance 2, not lost)."""
+        return tuple(j for j in self.view.neighbours if j not in self.lost)
+
+    @property
+    def intent_round(self) -> int:
+        return self.flood_rounds + 1
+
+    def expected(self, rnd: int) -> set[int]:
+        """Who this agent waits to hear from in round ``rnd`` (announce and intent rounds)."""
+        return set(self.peers) - self.heard.get(rnd, set()) if rnd <= self.intent_round else set()
+
+    def outbox(self, rnd: int) -> list[tuple[int, Payload]]:
+        if self.pinned or not self.peers:
+            return []
+        if rnd <= self.flood_rounds:
+            return [(j, tuple(v for v in self.fresh if v.agent != j)) for j in self.peers]
+        if rnd == self.intent_round and self.intent is not None:
+            return [(j, Intent(self.intent)) for j in self.peers]
+        return []
+
+    def receive(self, rnd: int, sender: int, payload: Payload) -> bool:
+        """Take one message; False when it is dropped (duplicate, not a peer, wrong round or kind)."""
+        if sender not in self.peers or self.pinned:
+            return False
+        if rnd <= self.intent_round:
+            if rnd <= self.ended:
+                return False  # late: that round is over
+            heard = self.heard.setdefault(rnd, set())
+            if sender in heard:
+                return False
+            if rnd <= self.flood_rounds and isinstance(payload, tuple):
+                heard.add(sender)
+                for v in payload:
+                    if v.agent not in self.known:
+                        self.known[v.agent] = v
+                        self.learnt.append(v)
+                return True
+            if rnd == self.intent_round and isinstance(payload, Intent) and self.intent is not None:
+                heard.add(sender)
+                self.intents[sender] = payload.cell
+                if payload.cell == self.view.cell and sender != self.agent:
+                    self.waiters.add(sender)
+                return True
+            return False
+        if isinstance(payload, Commit) and self.commit is None and self.intent is not None:
+            occupant = self._occupant(self.intent)
+            if sender == occupant and self.occupant_commit is None:
+                self.occupant_commit = payload
+                self._settle(rnd + 1)
+                return True
+        return False
+
+    def end_round(self, rnd: int) -> None:
+        """A round is over (all its messages in, or its wait ran out)."""
+        self.ended = max(self.ended, rnd)
+        if rnd <= self.flood_rounds:
+            self.fresh, self.learnt = self.learnt, []
+            if rnd == self.flood_rounds:
+                self._plan()
+        elif rnd == self.intent_round:
+            self._settle(rnd + 1)
+
+    def give_up(self) -> None:
+        """The commit wait ran out (or the rounds did): stay."""
+        if self.commit is None:
+            self.commit = Commit(None)
+
+    def commits_due(self) -> list[tuple[int, Commit]]:
+        """This agent's commit, once made, for every agent that intends its cell (sent once, in
+        ``commit_round``)."""
+        if self.commit is None or self._sent_commit:
+            return []
+        self._sent_commit = True
+        return [(j, self.commit) for j in sorted(self.waiters) if j not in self.lost]
+
+    def count_sent(self, rnd: int, payload: Payload) -> int:
+        """Account for one message sent in round ``rnd``; its data's size."""
+        size = payload_size(payload)
+        self.sent_messages += 1
+        self.sent_bytes += size
+        self.last_round = max(self.last_round, rnd)
+        return size
+
+    @property
+    def move(self) -> Cell:
+        return self.commit.cell if self.commit is not None and self.commit.cell is not None else self.view.cell
+
+    @property
+    def settled(self) -> bool:
+        return self.commit is not None
+
+    # --- internals ---
+    def _occupant(self, cell: Cell) -> int:
+        for j, c in self.fov_cells.items():
+            if c == cell and j != self.agent:
+                return j
+        return -1
+
+    def _plan(self) -> None:
+        if self.pinned:
+            self.intent = self.view.cell
+            return
+        fixed = [(j, c) for j, c in self.fov_cells.items() if j not in self.known]
+        self.intent = local_cs_pibt(self.known, fixed)[self.agent]
+
+    def _settle(self, rnd: int) -> None:
+        """Commit when what has arrived allows it (in round ``rnd``); stay when it never can."""
+        if self.commit is not None or self.intent is None or self.ended < self.intent_round:
+            return
+        self.commit_round = rnd
+        u, v = self.intent, self.view.cell
+        if self.pinned or u == v:
+            self.commit = Commit(None)
+            return
+        # Every other agent that could claim u (within distance 1 of it: all our distance-2 peers) must have
+        # sent an intent, and not for u.
+        for j, c in self.fov_cells.items():
+            if j != self.agent and _manhattan(c, u) <= 1 and self.intents.get(j, u) == u:
+                self.commit = Commit(None)
+                return
+        k = self._occupant(u)
+        if k < 0:
+            self.commit = Commit(u, 1)
+            return
+        if self._in_cycle(k):
+            self.commit = Commit(None)
+            return
+        got = self.occupant_commit
+        if got is None:
+            return  # wait for the occupant
+        if got.cell is None or got.cell == v or got.depth + 1 > self.commit_depth:
+            self.commit = Commit(None)
+        else:
+            self.commit = Commit(u, got.depth + 1)
+
+    def _in_cycle(self, k: int) -> bool:
+        """The intents known lead from our target's occupant back to us: a rotation, which never commits."""
+        seen = {self.agent}
+        while k >= 0 and k not in seen:
+            seen.add(k)
+            nxt = self.intents.get(k)
+            if nxt is None or nxt == self.fov_cells.get(k):
+                return False
+            k = self._occupant(nxt)
+        return k == self.agent
+
+
+# --- all agents in one process ----------------------------------------------------------------------------
+
+# A fault decides the fate of one message: (round, sender, receiver) -> "deliver", "drop", "duplicate" or
+# "delay" (arrives one round late: too late for an announce or intent round, a round later for a commit).
+Fault = Callable[[int, int, int], str]
+
+
+def run_rounds(agents: Mapping[int, ShieldAgent], fault: Fault | None = None) -> RoundStats:
+    """Play one step's rounds for every agent in one process. Deterministic for a given ``fault``.
+
+    Announce and intent rounds are synchronous (a round ends when its messages are in); commits travel one
+    hop per round, for as many rounds as the longest commit chain allows."""
+    stats = RoundStats()
+    if not agents:
+        return stats
+    intent_round = max(a.intent_round for a in agents.values())
+    last = intent_round + max(a.commit_depth for a in agents.values()) + 1
+    delayed: list[tuple[int, int, int, Payload]] = []
+    for rnd in range(1, last + 1):
+        inbox, delayed_next = [], []
+        for i, a in agents.items():
+            items = a.outbox(rnd) if rnd <= intent_round else a.commits_due()
+            for receiver, payload in items:
+                stats.messages += 1
+                stats.bytes += a.count_sent(rnd, payload)
+                stats.rounds = max(stats.rounds, rnd)
+                fate = fault(rnd, i, receiver) if fault is not None else "deliver"
+                if fate == "drop" or receiver not in agents:
+                    continue
+                target = delayed_next if fate == "delay" else inbox
+                target.extend([(receiver, i, rnd, payload)] * (2 if fate == "duplicate" else 1))
+        for receiver, sender, sent_in, payload in delayed + inbox:
+            agents[receiver].receive(sent_in, sender, payload)
+        delayed = delayed_next
+        if rnd <= intent_round:
+            for a in agents.values():
+                a.end_round(rnd)
+        elif not inbox and not delayed:
+            break  # no commit arrived, so none can be made any more
+    for a in agents.values():
+        a.give_up()
+    return stats
+
+
+# --- one episode, as dcc-eval runs it ---------------------------------------------------------------------
+
+
+def conflict_neighbours(positions: np.ndarray) -> list[tuple[int, ...]]:
+    """For each agent: the agents within Manhattan distance 2, ascending."""
+    positions = np.asarray(positions, dtype=np.int64)
+    d = np.abs(positions[None, :, :] - positions[:, None, :]).sum(axis=2)
+    np.fill_diagonal(d, CONFLICT_RADIUS + 1)
+    return [tuple(np.flatnonzero(row <= CONFLICT_RADIUS).tolist()) for row in d]
+
+
+def fov_cells_of(positions: np.ndarray) -> list[dict[int, Cell]]:
+    """For each agent: every agent in its field of view (Chebyshev radius 4) and its cell, itself included."""
+    positions = np.asarray(positions, dtype=np.int64)
+    cheb = np.abs(positions[None, :, :] - positions[:, None, :]).max(axis=2)
+    cells = [tuple(map(int, p)) for p in positions]
+    return [{int(j): cells[j] for j in np.flatnonzero(row <= FOV_RADIUS)} for row in cheb]
+
+
+class DistributedShield:
+    """The distributed shield along one episode, all agents in one process (``dcc-eval --shield distributed``).
+
+    Each agent's memory is its own (``ShieldMemory``), fed only its own observation; the step's rounds run
+    through ``run_rounds``, optionally with a message fault. Counts: ``changed`` (actions changed),
+    ``messages``, ``bytes``, ``rounds`` (per step), ``conflicts`` (audited: must stay 0).
+    """
+
+    def __init__(self, goals: np.ndarray, stall_steps: int, flood_rounds: int = DEFAULT_FLOOD_ROUNDS,
+                 commit_depth: int = DEFAULT_COMMIT_DEPTH, fault: Fault | None = None,
+                 message_loss: float = 0.0, seed: int = 0) -> None:
+        if flood_rounds < 1 or commit_depth < 1:
+            raise ValueError(f"shield flood rounds and commit depth must be >= 1, got {flood_rounds} and "
+                             f"{commit_depth}")
+        self.goals = np.asarray(goals, dtype=np.int64)
+        self.memories = [ShieldMemory(i, stall_steps) for i in range(len(self.goals))]
+        self.flood_rounds = flood_rounds
+        self.commit_depth = commit_depth
+        if fault is None and message_loss > 0.0:
+            rng = np.random.default_rng(seed)
+
+            def fault(_round: int, _sender: int, _receiver: int) -> str:
+                return "drop" if rng.random() < message_loss else "deliver"
+
+        self.fault = fault
+        self.changed = 0
+        self.rescued_steps = 0  # no central plan ever: kept for the report's shape
+        self.step_stats: list[RoundStats] = []
+
+    def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
+                 pinned: np.ndarray | None = None, fov: np.ndarray | None = None) -> np.ndarray:
+        if fov is None:
+            raise ValueError("the distributed shield needs every agent's field of view")
+        positions = np.asarray(positions, dtype=np.int64)
+        n = len(positions)
+        q = np.asarray(q_values, dtype=np.float64).reshape(n, NUM_ACTIONS)
+        pinned = np.zeros(n, dtype=bool) if pinned is None else np.asarray(pinned, dtype=bool)
+        neighbours = conflict_neighbours(positions)
+        fovs = fov_cells_of(positions)
+        agents = {}
+        for i in range(n):
+            cell, goal = tuple(map(int, positions[i])), tuple(map(int, self.goals[i]))
+            agents[i] = make_agent(self.memories[i], cell, goal, fov[i], q[i], neighbours[i], fovs[i],
+                                   bool(pinned[i]), self.flood_rounds, self.commit_depth,
+                                   frozenset(np.flatnonzero(pinned).tolist()))
+        stats = run_rounds(agents, self.fault)
+        self.step_stats.append(stats)
+        actions = np.array([step_action(agents[i].view.cell, agents[i].move) for i in range(n)], dtype=np.int64)
+        if proposed is not None:
+            self.changed += int((actions != np.asarray(proposed)).sum())
+        return actions
+
+
+def make_agent(memory: ShieldMemory, cell: Cell, goal: Cell, fov: np.ndarray, q: np.ndarray | None,
+               neighbours: Sequence[int], fov_cells: Mapping[int, Cell], pinned: bool, flood_rounds: int,
+               commit_depth: int, lost: frozenset[int] = frozenset()) -> ShieldAgent:
+    """One agent's step: update its memory with the observation, build its view and its state machine."""
+    memory.observe(cell, goal, fov)
+    candidates = (cell,) if pinned else candidate_cells(cell, goal, fov, q, memory.stalled)
+    assert memory.priority is not None
+    view = ShieldView(memory.agent, cell, memory.priority, candidates, tuple(sorted(neighbours)))
+    return ShieldAgent(view, dict(fov_cells), flood_rounds, commit_depth, pinned,
+                       frozenset(lost) - {memory.agent})
+
+
+def step_action(cell: Cell, nxt: Cell) -> int:
+    """The action that takes ``cell`` to the neighbouring (or same) cell ``nxt``."""
+    delta = [nxt[0] - cell[0], nxt[1] - cell[1]]
+    return int(ACTIONS.tolist().index(delta))
