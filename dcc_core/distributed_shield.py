@@ -38,6 +38,7 @@ no closer to its goal than ``stall_steps`` steps ago ranks its candidates by dis
 
 from __future__ import annotations
 
+import random
 import struct
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -45,6 +46,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
+from scipy import ndimage
 
 from dcc_core.grid import ACTIONS, FOV_RADIUS, NUM_ACTIONS, STAY
 
@@ -74,10 +76,16 @@ DEFAULT_FLOOD_ROUNDS = 2
 DEFAULT_COMMIT_DEPTH = 16
 CONFLICT_RADIUS = 2  # Manhattan: two agents farther apart can neither claim one cell nor swap
 _GOLDEN = 0.6180339887498949
+PLAN_PRIORITY = 1e6  # added to the priority of an agent on a rescue plan
+RESCUE_ITERATIONS = 2000  # LaCAM's budget for a local plan (iterations, not seconds: every run plans alike)
 
 
 def _manhattan(a: Cell, b: Cell) -> int:
     return abs(a[0] - b[0]) + abs(a[1] - b[1])
+
+
+def _chebyshev(a: Cell, b: Cell) -> int:
+    return max(abs(a[0] - b[0]), abs(a[1] - b[1]))
 
 
 @dataclass(frozen=True)
@@ -89,6 +97,8 @@ class ShieldView:
     priority: float
     candidates: tuple[Cell, ...]  # next cells, best first; a pinned agent's only one is its own cell
     neighbours: tuple[int, ...]  # its agents within Manhattan distance 2, ascending
+    goal: Cell = (-1, -1)  # for a local plan's subgoals
+    leading: bool = False  # this step it plans a rescue for the agents it knows in its field of view
 
 
 @dataclass(frozen=True)
@@ -102,15 +112,23 @@ class Commit:
     depth: int = 0
 
 
+@dataclass(frozen=True)
+class Plan:
+    """A rescue leader's plan for one agent: the cells from the next step on (empty: no plan)."""
+
+    path: tuple[Cell, ...]
+
+
 class Kind(IntEnum):
     """A shield message's kind (the ``kind`` field of ``dcc_msgs/ShieldMessage``)."""
 
     ANNOUNCE = 0
     INTENT = 1
     COMMIT = 2
+    PLAN = 3
 
 
-Payload = tuple[ShieldView, ...] | Intent | Commit
+Payload = tuple[ShieldView, ...] | Intent | Commit | Plan
 
 
 # --- the plan: CS-PIBT over the agents one knows -------------------------------------------------------
@@ -215,9 +233,20 @@ class ShieldMemory:
     move raises it by one. ``stalled``: no closer to the goal than ``stall_steps`` steps ago (and off it).
     """
 
-    def __init__(self, agent: int, stall_steps: int) -> None:
+    def __init__(self, agent: int, stall_steps: int, rescue_after: int = 0, rescue_steps: int = 1) -> None:
         self.agent = agent
         self.stall_steps = stall_steps
+        self.rescue_after = rescue_after
+        self.rescue_steps = rescue_steps
+        self.steps = 0
+        self.best = 0  # the smallest distance so far (relative to the start)
+        self.stuck = 0  # steps off the goal since ``best`` last fell; counted across visits to the goal
+        self.leading = False  # this step: plans a rescue for its neighbourhood
+        self.rescues = 0  # rescues this agent led
+        self.plan: dict[int, tuple[Cell, Cell]] = {}  # step -> (where it stands, where it moves) of a plan
+        self.planned_steps = 0  # steps it moved by a plan
+        self.detour_left = 0
+        self.detours = 0
         self.fraction = (agent * _GOLDEN) % 1.0
         self.priority: float | None = None
         self.distance = 0  # relative to the start
@@ -242,12 +271,141 @@ class ShieldMemory:
                 self.history.clear()
         self._cell = cell
         self._bits = tuple(bool(b) for b in np.asarray(fov, dtype=bool)[2:6, FOV_RADIUS, FOV_RADIUS])
-        self.history.append(0 if self.on_goal else self.distance)
+        self.history.append(self.distance)
+        self.steps += 1
+        # Livelock: the goal touched now and then does not count as progress (agents taking turns on adjacent
+        # goals), only a distance never reached before does.
+        if self.distance < self.best:
+            self.best, self.stuck = self.distance, 0
+        elif not self.on_goal:
+            self.stuck += 1
+        if self.detour_left > 0:
+            self.detour_left -= 1
+        step = self.plan.get(self.steps)
+        if step is not None and step[0] != cell:
+            self.plan.clear()  # off the plan: back to the policy's own preferences
+        self.leading = (self.rescue_after > 0 and self.stuck >= self.rescue_after and not self.plan
+                        and not self.detour_left)
+        if self.leading:
+            self.stuck = 0  # the next rescue waits another rescue_after steps, planned or not
+            self.rescues += 1
+
+    def planned_move(self) -> Cell | None:
+        """Where a rescue plan takes the agent this step, if it is on one."""
+        step = self.plan.get(self.steps)
+        return step[1] if step is not None else None
+
+    def adopt(self, path: Sequence[Cell], here: Cell) -> None:
+        """Follow ``path`` from the next step on (this step the agent stays at ``here``)."""
+        cells = [here, *path]
+        self.plan = {self.steps + 1 + k: (cells[k], cells[k + 1]) for k in range(len(path))}
+
+    def detour(self) -> None:
+        """No plan came of a rescue: a seeded random order for ``rescue_steps`` steps instead."""
+        self.detour_left = self.rescue_steps
+        self.detours += 1
 
     @property
     def stalled(self) -> bool:
         return (self.stall_steps > 0 and not self.on_goal and len(self.history) > self.stall_steps
                 and self.history[-1] >= self.history[0])
+
+    @property
+    def detouring(self) -> bool:
+        """On a detour: for ``rescue_steps`` steps the agent ranks its moves in a seeded random order (seeded by
+        agent and step, so every run of the same episode detours alike)."""
+        return self.detour_left > 0
+
+    def detour_order(self, candidates: tuple[Cell, ...]) -> tuple[Cell, ...]:
+        order = list(candidates)
+        random.Random(self.agent * 1_000_003 + self.steps).shuffle(order)
+        return tuple(order)
+
+
+# --- livelock rescue: a local plan made by one agent for the agents it sees --------------------------------
+
+
+def _relative_distances(fov: np.ndarray, free: np.ndarray) -> dict[Cell, int]:
+    """Distance to the agent's goal of each window cell it can reach inside the window, relative to its own cell,
+    from the heuristic channels (a move along a set channel lowers the distance by one, any other raises it)."""
+    r = FOV_RADIUS
+    rel = {(r, r): 0}
+    queue = deque([(r, r)])
+    while queue:
+        u = queue.popleft()
+        for a, (dx, dy) in enumerate(ACTIONS.tolist()[:STAY]):
+            w = (u[0] + dx, u[1] + dy)
+            if 0 <= w[0] < free.shape[0] and 0 <= w[1] < free.shape[1] and free[w] and w not in rel:
+                rel[w] = rel[u] + (-1 if fov[2 + a, u[0], u[1]] else 1)
+                queue.append(w)
+    return rel
+
+
+def rescue_plan(leader: ShieldView, known: Mapping[int, ShieldView], fov_cells: Mapping[int, Cell],
+                fov: np.ndarray, steps: int) -> tuple[list[int], dict[int, tuple[Cell, ...]]]:
+    """The rescue leader's plan: LaCAM (``expert.solve``, an iteration budget) on its 9x9 field of view for the
+    agents it knows there; agents it sees but does not know stand still as obstacles. Each agent heads for its
+    goal if that lies in the window, else for the window cell nearest it (the leader by its own distance, the
+    others by Manhattan distance). Returns (the agents planned for, each one's next ``steps`` cells; no paths when
+    no plan was found)."""
+    from dcc_core.expert import SolverConfig, solve  # the planner only where a rescue runs
+
+    r, (cx, cy) = FOV_RADIUS, leader.cell
+    size = 2 * r + 1
+
+    def local(c: Cell) -> Cell:
+        return c[0] - cx + r, c[1] - cy + r
+
+    def inside(c: Cell) -> bool:
+        return _chebyshev(c, leader.cell) <= r
+
+    free = np.zeros((size, size), dtype=bool)
+    for fx in range(size):
+        for fy in range(size):
+            u = (cx + fx - r, cy + fy - r)
+            free[fx, fy] = not fov[1, fx, fy] and (u == leader.goal or bool(fov[2:6, fx, fy].any()))
+    free[r, r] = True
+    participants = sorted(j for j, v in known.items() if inside(v.cell))
+    for j in participants:
+        free[local(known[j].cell)] = True
+    for j, c in fov_cells.items():
+        if j not in known and inside(c):
+            free[local(c)] = False
+    labels = ndimage.label(free)[0]
+    rel = _relative_distances(fov, free)
+    order = [leader.agent] + sorted((j for j in participants if j != leader.agent),
+                                    key=lambda j: (-known[j].priority, j))
+    cells = sorted(zip(*np.nonzero(free), strict=True))
+    taken: set[Cell] = set()
+    goals: dict[int, Cell] = {}
+    for j in order:
+        v = known[j]
+        start = local(v.cell)
+        if inside(v.goal):
+            options = [local(v.goal)]
+        elif j == leader.agent:
+            options = sorted(rel, key=lambda c: (rel[c], c))
+        else:
+            target = local(v.goal)
+            options = sorted(((int(x), int(y)) for x, y in cells), key=lambda c: (_manhattan(c, target), c))
+        goal = next((c for c in [*options, start] if free[c] and labels[c] == labels[start] and c not in taken),
+                    None)
+        if goal is None:
+            return participants, {}
+        taken.add(goal)
+        goals[j] = goal
+    grid = (~free).astype(np.int64)
+    starts = np.array([local(known[j].cell) for j in participants], dtype=np.int64)
+    targets = np.array([goals[j] for j in participants], dtype=np.int64)
+    try:
+        plan = solve(grid, starts, targets, max_steps=4 * size, time_limit_s=float("inf"),
+                     config=SolverConfig(max_iterations=RESCUE_ITERATIONS))
+    except ValueError:
+        plan = None
+    if plan is None or len(plan) < 2:
+        return participants, {}
+    return participants, {j: tuple((int(x) + cx - r, int(y) + cy - r) for x, y in plan[1:steps + 1, k].tolist())
+                          for k, j in enumerate(participants)}
 
 
 # --- one agent's rounds ---------------------------------------------------------------------------------
@@ -262,13 +420,15 @@ class RoundStats:
     rounds: int = 0  # rounds until the last agent's move was settled (announce + intent + commit depth)
 
 
-_VIEW = struct.Struct("<Hiidb")  # agent, cell, priority, number of candidates
+_VIEW = struct.Struct("<Hiidii?B")  # agent, cell, priority, goal, leading, number of candidates
 _CELL = struct.Struct("<ii")
 _COMMIT = struct.Struct("<?iiB")  # moves, cell, depth
 
 
 def kind_of(payload: Payload) -> Kind:
-    return Kind.ANNOUNCE if isinstance(payload, tuple) else Kind.INTENT if isinstance(payload, Intent) else Kind.COMMIT
+    if isinstance(payload, tuple):
+        return Kind.ANNOUNCE
+    return {Intent: Kind.INTENT, Commit: Kind.COMMIT, Plan: Kind.PLAN}[type(payload)]
 
 
 def encode_payload(payload: Payload) -> bytes:
@@ -278,9 +438,11 @@ def encode_payload(payload: Payload) -> bytes:
     if isinstance(payload, Commit):
         cell = payload.cell if payload.cell is not None else (0, 0)
         return _COMMIT.pack(payload.cell is not None, *cell, payload.depth)
+    if isinstance(payload, Plan):
+        return struct.pack("<B", len(payload.path)) + b"".join(_CELL.pack(*c) for c in payload.path)
     parts = [struct.pack("<B", len(payload))]
     for v in payload:
-        parts.append(_VIEW.pack(v.agent, *v.cell, v.priority, len(v.candidates)))
+        parts.append(_VIEW.pack(v.agent, *v.cell, v.priority, *v.goal, v.leading, len(v.candidates)))
         parts += [_CELL.pack(*c) for c in v.candidates]
         parts.append(struct.pack(f"<B{len(v.neighbours)}H", len(v.neighbours), *v.neighbours))
     return b"".join(parts)
@@ -298,11 +460,19 @@ def decode_payload(kind: int, data: bytes) -> Payload:
                 raise ValueError(f"a commit is {_COMMIT.size} bytes, got {len(data)}")
             moves, x, y, depth = _COMMIT.unpack(data)
             return Commit((x, y) if moves else None, depth)
+        if kind == Kind.PLAN:
+            (count,) = struct.unpack_from("<B", data)
+            if len(data) != 1 + count * _CELL.size:
+                raise ValueError(f"a plan of {count} cells is {1 + count * _CELL.size} bytes, got {len(data)}")
+            path = tuple(_CELL.unpack_from(data, 1 + k * _CELL.size) for k in range(count))
+            if any(_manhattan(a, b) > 1 for a, b in zip(path, path[1:], strict=False)):
+                raise ValueError("a plan's cells are not one move apart")
+            return Plan(path)
         if kind != Kind.ANNOUNCE:
             raise ValueError(f"unknown kind {kind}")
         (count,), pos, views = struct.unpack_from("<B", data), 1, []
         for _ in range(count):
-            agent, x, y, priority, nc = _VIEW.unpack_from(data, pos)
+            agent, x, y, priority, gx, gy, leading, nc = _VIEW.unpack_from(data, pos)
             pos += _VIEW.size
             if not 1 <= nc <= NUM_ACTIONS or not np.isfinite(priority):
                 raise ValueError(f"view of agent {agent}: {nc} candidates, priority {priority}")
@@ -313,7 +483,7 @@ def decode_payload(kind: int, data: bytes) -> Payload:
             pos += 1 + 2 * nn
             if any(_manhattan(c, (x, y)) > 1 for c in cands):
                 raise ValueError(f"view of agent {agent}: a candidate is not a neighbouring cell")
-            views.append(ShieldView(agent, (x, y), priority, cands, tuple(nbs)))
+            views.append(ShieldView(agent, (x, y), priority, cands, tuple(nbs), (gx, gy), leading))
         if pos != len(data):
             raise ValueError(f"{len(data) - pos} bytes after the views")
         return tuple(views)
@@ -356,6 +526,12 @@ class ShieldAgent:
     sent_messages: int = 0
     sent_bytes: int = 0
     last_round: int = 0  # the last round this agent sent a message in
+    memory: ShieldMemory | None = None  # the agent's own, for rescue plans
+    fov: np.ndarray | None = None  # its observation: the map a rescue leader plans on
+    rescue_steps: int = 16
+    leaders: set[int] = field(default_factory=set)  # known rescue leaders whose field of view holds this agent
+    plans_out: dict[int, Plan] = field(default_factory=dict)  # a leader's plan for each agent it planned for
+    plan_in: dict[int, Plan] = field(default_factory=dict)  # leader -> its plan for this agent
     _sent_commit: bool = False
 
     def __post_init__(self) -> None:
@@ -379,8 +555,12 @@ class ShieldAgent:
         return self.flood_rounds + 1
 
     def expected(self, rnd: int) -> set[int]:
-        """Who this agent waits to hear from in round ``rnd`` (announce and intent rounds)."""
-        return set(self.peers) - self.heard.get(rnd, set()) if rnd <= self.intent_round else set()
+        """Who this agent waits to hear from in round ``rnd`` (announce and intent rounds; in the intent round
+        also the plans of the rescue leaders it knows of)."""
+        if rnd > self.intent_round:
+            return set()
+        waiting = set(self.peers) - self.heard.get(rnd, set())
+        return waiting | (self.leaders - set(self.plan_in)) if rnd == self.intent_round else waiting
 
     def outbox(self, rnd: int) -> list[tuple[int, Payload]]:
         if self.pinned or not self.peers:
@@ -388,11 +568,16 @@ class ShieldAgent:
         if rnd <= self.flood_rounds:
             return [(j, tuple(v for v in self.fresh if v.agent != j)) for j in self.peers]
         if rnd == self.intent_round and self.intent is not None:
-            return [(j, Intent(self.intent)) for j in self.peers]
+            return [(j, Intent(self.intent)) for j in self.peers] + sorted(self.plans_out.items())
         return []
 
     def receive(self, rnd: int, sender: int, payload: Payload) -> bool:
         """Take one message; False when it is dropped (duplicate, not a peer, wrong round or kind)."""
+        if isinstance(payload, Plan):
+            if rnd != self.intent_round or rnd <= self.ended or sender not in self.leaders or sender in self.plan_in:
+                return False
+            self.plan_in[sender] = payload
+            return True
         if sender not in self.peers or self.pinned:
             return False
         if rnd <= self.intent_round:
@@ -475,6 +660,12 @@ class ShieldAgent:
             return
         fixed = [(j, c) for j, c in self.fov_cells.items() if j not in self.known]
         self.intent = local_cs_pibt(self.known, fixed)[self.agent]
+        self.leaders = {j for j, v in self.known.items() if v.leading and j != self.agent
+                        and _chebyshev(v.cell, self.view.cell) <= FOV_RADIUS}
+        if self.view.leading and self.fov is not None:
+            participants, paths = rescue_plan(self.view, self.known, self.fov_cells, self.fov, self.rescue_steps)
+            self.plans_out = {j: Plan(paths.get(j, ())) for j in participants if j != self.agent}
+            self._own_plan = paths.get(self.agent, ())
 
     def _settle(self, rnd: int) -> None:
         """Commit when what has arrived allows it (in round ``rnd``); stay when it never can."""
@@ -482,13 +673,19 @@ class ShieldAgent:
             return
         self.commit_round = rnd
         u, v = self.intent, self.view.cell
+        if self._freeze_for_a_plan():
+            self.commit = Commit(None)  # a rescue plan starts next step from where everybody stands now
+            return
         if self.pinned or u == v:
             self.commit = Commit(None)
             return
         # Every other agent that could claim u (within distance 1 of it: all our distance-2 peers) must have
-        # sent an intent, and not for u.
+        # sent an intent; where plans disagree and another intends u too, the higher priority keeps it (both
+        # know both priorities from the first announce round; an unknown one counts as higher).
         for j, c in self.fov_cells.items():
-            if j != self.agent and _manhattan(c, u) <= 1 and self.intents.get(j, u) == u:
+            if j == self.agent or _manhattan(c, u) > 1:
+                continue
+            if j not in self.intents or (self.intents[j] == u and (c == u or not self._outranks(j))):
                 self.commit = Commit(None)
                 return
         k = self._occupant(u)
@@ -505,6 +702,24 @@ class ShieldAgent:
             self.commit = Commit(None)
         else:
             self.commit = Commit(u, got.depth + 1)
+
+    def _freeze_for_a_plan(self) -> bool:
+        """A rescue leader, or an agent a leader planned for: adopt the plan (from the next step) and stay."""
+        if self.view.leading:
+            path = getattr(self, "_own_plan", ())
+        else:
+            ranked = sorted(self.plan_in, key=lambda j: (-self.known[j].priority, j))
+            path = next((self.plan_in[j].path for j in ranked if self.plan_in[j].path), ())
+        if self.memory is not None:
+            if path:
+                self.memory.adopt(path, self.view.cell)
+            elif self.view.leading:
+                self.memory.detour()
+        return bool(path) or self.view.leading
+
+    def _outranks(self, j: int) -> bool:
+        other = self.known.get(j)
+        return other is not None and (self.view.priority, -self.agent) > (other.priority, -j)
 
     def _in_cycle(self, k: int) -> bool:
         """The intents known lead from our target's occupant back to us: a rotation, which never commits."""
@@ -591,12 +806,12 @@ class DistributedShield:
 
     def __init__(self, goals: np.ndarray, stall_steps: int, flood_rounds: int = DEFAULT_FLOOD_ROUNDS,
                  commit_depth: int = DEFAULT_COMMIT_DEPTH, fault: Fault | None = None,
-                 message_loss: float = 0.0, seed: int = 0) -> None:
+                 message_loss: float = 0.0, seed: int = 0, rescue_after: int = 0, rescue_steps: int = 1) -> None:
         if flood_rounds < 1 or commit_depth < 1:
             raise ValueError(f"shield flood rounds and commit depth must be >= 1, got {flood_rounds} and "
                              f"{commit_depth}")
         self.goals = np.asarray(goals, dtype=np.int64)
-        self.memories = [ShieldMemory(i, stall_steps) for i in range(len(self.goals))]
+        self.memories = [ShieldMemory(i, stall_steps, rescue_after, rescue_steps) for i in range(len(self.goals))]
         self.flood_rounds = flood_rounds
         self.commit_depth = commit_depth
         if fault is None and message_loss > 0.0:
@@ -607,8 +822,16 @@ class DistributedShield:
 
         self.fault = fault
         self.changed = 0
-        self.rescued_steps = 0  # no central plan ever: kept for the report's shape
+        self.rescued_steps = 0  # steps a central plan decided: none, ever
         self.step_stats: list[RoundStats] = []
+
+    @property
+    def local_plans(self) -> int:
+        return sum(m.rescues for m in self.memories)
+
+    @property
+    def planned_agent_steps(self) -> int:
+        return sum(m.planned_steps for m in self.memories)
 
     def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
                  pinned: np.ndarray | None = None, fov: np.ndarray | None = None) -> np.ndarray:
@@ -641,9 +864,21 @@ def make_agent(memory: ShieldMemory, cell: Cell, goal: Cell, fov: np.ndarray, q:
     memory.observe(cell, goal, fov)
     candidates = (cell,) if pinned else candidate_cells(cell, goal, fov, q, memory.stalled)
     assert memory.priority is not None
-    view = ShieldView(memory.agent, cell, memory.priority, candidates, tuple(sorted(neighbours)))
+    priority = memory.priority
+    planned = memory.planned_move()
+    if pinned:
+        memory.plan.clear()
+    elif planned is not None and planned in candidates:
+        candidates = (planned, *(c for c in candidates if c != planned))
+        priority += PLAN_PRIORITY  # on a rescue plan: it goes first, others are pushed out of its way
+        memory.planned_steps += 1
+    elif memory.detouring:
+        candidates = memory.detour_order(candidates)
+    leading = memory.leading and not pinned
+    view = ShieldView(memory.agent, cell, priority, candidates, tuple(sorted(neighbours)), goal, leading)
     return ShieldAgent(view, dict(fov_cells), flood_rounds, commit_depth, pinned,
-                       frozenset(lost) - {memory.agent})
+                       frozenset(lost) - {memory.agent}, memory=memory, fov=np.asarray(fov, dtype=bool),
+                       rescue_steps=memory.rescue_steps)
 
 
 def step_action(cell: Cell, nxt: Cell) -> int:

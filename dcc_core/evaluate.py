@@ -199,6 +199,8 @@ class CaseResult:
     shield_bytes: int = 0
     shield_rounds: tuple[int, ...] = ()  # per step
     conflicts: int = 0
+    local_plans: int = 0  # distributed: rescue plans agents made for their neighbourhood
+    planned_agent_steps: int = 0  # distributed: agent-steps moved by such a plan
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
@@ -240,7 +242,8 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
     return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace,
                       guard.changed if guard is not None else 0, guard.rescued_steps if guard is not None else 0,
                       sum(t.messages for t in traffic), sum(t.bytes for t in traffic),
-                      tuple(t.rounds for t in traffic), conflicts)
+                      tuple(t.rounds for t in traffic), conflicts, getattr(guard, "local_plans", 0),
+                      getattr(guard, "planned_agent_steps", 0))
 
 
 # Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
@@ -331,6 +334,8 @@ def _distributed_summary(results: Sequence[CaseResult], shield: ShieldConfig) ->
         "shield_bytes_per_step": sum(r.shield_bytes for r in results) / steps,
         "shield_rounds_mean": float(rounds.mean()),
         "shield_rounds_p99": float(np.percentile(rounds, 99)),
+        "avg_shield_local_plans": float(np.mean([r.local_plans for r in results])),
+        "avg_shield_planned_agent_steps": float(np.mean([r.planned_agent_steps for r in results])),
     }
 
 
@@ -484,10 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--shield-top-priority", action="store_true",
                         help="cs-pibt: the top-priority agent always takes PIBT's distance order")
     parser.add_argument("--shield-rescue-after", type=_non_negative_int, default=DEFAULT_RESCUE_AFTER,
-                        help="cs-pibt: when an agent has not come closer to its goal for this many steps, run the "
-                             f"expert's plan for a while (0: never; default {DEFAULT_RESCUE_AFTER})")
+                        help="when an agent has not come closer to its goal for this many steps, rescue: cs-pibt runs "
+                             "the expert's plan for a while, distributed: that agent plans for the agents in its field "
+                             f"of view (0: never; default {DEFAULT_RESCUE_AFTER})")
     parser.add_argument("--shield-rescue-steps", type=_positive_int, default=DEFAULT_RESCUE_STEPS,
-                        help=f"cs-pibt: steps of the expert's plan a rescue executes (default {DEFAULT_RESCUE_STEPS})")
+                        help=f"steps of the plan a rescue executes (default {DEFAULT_RESCUE_STEPS})")
     parser.add_argument("--shield-flood-rounds", type=_positive_int, default=DEFAULT_FLOOD_ROUNDS,
                         help="distributed: announce rounds, how many hops of neighbours an agent plans with "
                              f"(default {DEFAULT_FLOOD_ROUNDS})")

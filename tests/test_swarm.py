@@ -220,15 +220,16 @@ def test_shielded_swarm_trace_equals_shielded_in_process_rollout(rescue_after: s
     assert all(r != -0.5 for line in swarm for r in line["rewards"]), "a shielded step never collides"
 
 
-@pytest.mark.parametrize("index", [8, 9])
-def test_distributed_shield_swarm_trace_equals_in_process_rollout(index: int, lively_policy: Path,
-                                                                    instance_files: list[Path],
+@pytest.mark.parametrize(("index", "rescue_after"), [(8, None), (9, None), (8, "3")])
+def test_distributed_shield_swarm_trace_equals_in_process_rollout(index: int, rescue_after: str | None,
+                                                                    lively_policy: Path, instance_files: list[Path],
                                                                     ros_env: dict[str, str], tmp_path: Path) -> None:
     """`--shield distributed`: the agents agree on their moves over the shield topic, the simulator only applies
     and audits them; the trace equals `dcc-eval --form per-agent --shield distributed` line for line, nothing
-    conflicts, and the agents' shield traffic reaches summary.json."""
+    conflicts, and the agents' shield traffic reaches summary.json. With a short rescue-after, agents also lead
+    local rescue plans (plan messages to the agents in their field of view), and they match too."""
     test_set = instance_files[index]
-    shield = ["--shield", "distributed"]
+    shield = ["--shield", "distributed"] + (["--shield-rescue-after", rescue_after] if rescue_after else [])
     done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4", *shield)
     assert done.returncode == 0, done.stdout + done.stderr
     run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, *shield,
@@ -243,6 +244,8 @@ def test_distributed_shield_swarm_trace_equals_in_process_rollout(index: int, li
     record = json.loads((tmp_path / "eval.json").read_text())
     record = record[0] if isinstance(record, list) else record
     assert summary["conflicts"] == record["conflicts"] == 0
+    if rescue_after:
+        assert record["avg_shield_local_plans"] > 0 and record["avg_shield_planned_agent_steps"] > 0
     assert summary["timeouts"] == 0
     assert summary["shield_messages_per_step"] > 0
     assert summary["shield_messages_per_step"] == pytest.approx(record["shield_messages_per_step"])

@@ -57,6 +57,8 @@ dcc_agent_host:           # one agent process (agent_ids is its own: "3", "0,2,5
     inbox_readers: 1
     shield: none          # distributed: agree on the move with the neighbours before acting
     shield_stall_steps: 8
+    shield_rescue_after: 24
+    shield_rescue_steps: 16
     shield_flood_rounds: 2
     shield_commit_depth: 16
     shield_timeout_s: 1.0   # bounded wait of each shield round

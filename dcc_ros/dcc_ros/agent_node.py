@@ -46,7 +46,7 @@ from dcc_core.distributed_shield import (
 from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
 from dcc_core.protocol import COMM_MODES
-from dcc_core.shield import DEFAULT_STALL_STEPS
+from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS
 
 from . import wire
 from .auth import swarm_key
@@ -136,6 +136,8 @@ class AgentConfig:
     # topic (dcc_core.distributed_shield); "none": send the policy's action (the simulator's rule applies).
     shield: str = "none"
     shield_stall_steps: int = DEFAULT_STALL_STEPS
+    shield_rescue_after: int = DEFAULT_RESCUE_AFTER  # no closer for this many steps: lead a local rescue plan
+    shield_rescue_steps: int = DEFAULT_RESCUE_STEPS
     shield_flood_rounds: int = DEFAULT_FLOOD_ROUNDS
     shield_commit_depth: int = DEFAULT_COMMIT_DEPTH
     shield_timeout_s: float = 1.0  # bounded wait of each shield round; then the agent plans without the missing
@@ -167,11 +169,13 @@ class AgentNode(Node):
         if config.shield not in ("none", "distributed"):
             raise ValueError(f"agent shield must be 'none' or 'distributed', got {config.shield!r} (the central "
                              "cs-pibt shield runs in the simulator)")
-        if config.shield_flood_rounds < 1 or config.shield_commit_depth < 1 or config.shield_stall_steps < 0:
-            raise ValueError("shield_flood_rounds and shield_commit_depth must be >= 1, shield_stall_steps >= 0")
+        if (config.shield_flood_rounds < 1 or config.shield_commit_depth < 1 or config.shield_rescue_steps < 1
+                or config.shield_stall_steps < 0 or config.shield_rescue_after < 0):
+            raise ValueError("shield_flood_rounds, shield_commit_depth and shield_rescue_steps must be >= 1, "
+                             "shield_stall_steps and shield_rescue_after >= 0")
         self.shield_config = config
         self.distributed = config.shield == "distributed"
-        self.shield_memory = ShieldMemory(agent_id, config.shield_stall_steps)
+        self.shield_memory = self._new_shield_memory()
         self.shield_out: dict[int, Outbox] = {}
         self.seen_shielders: set[int] = set()
         self.shield_early: dict[tuple[int, int], list[wire.WireShield]] = {}
@@ -305,7 +309,7 @@ class AgentNode(Node):
                 self.get_logger().info(f"episode {obs.episode_id} starts: hidden state reset")
             self.episode_id = obs.episode_id
             self.hidden = torch.zeros_like(self.hidden)
-            self.shield_memory = ShieldMemory(self.agent_id, self.shield_config.shield_stall_steps)
+            self.shield_memory = self._new_shield_memory()
             self.shield_early = {k: v for k, v in self.shield_early.items() if k[0] == obs.episode_id}
             self.work, self.last_done_step = None, -1
             self.early = {k: v for k, v in self.early.items() if k[0] == obs.episode_id}
@@ -510,6 +514,10 @@ class AgentNode(Node):
             self.marker_pub.publish(self._markers(work))
 
     # --- the distributed shield's rounds (dcc_core.distributed_shield.ShieldAgent over the shield topic) ----
+    def _new_shield_memory(self) -> ShieldMemory:
+        c = self.shield_config
+        return ShieldMemory(self.agent_id, c.shield_stall_steps, c.shield_rescue_after, c.shield_rescue_steps)
+
     def _start_shield(self, work: StepWork) -> None:
         obs, c = work.obs, self.shield_config
         cell, goal = (int(obs.cell[0]), int(obs.cell[1])), (int(obs.goal[0]), int(obs.goal[1]))

@@ -172,7 +172,9 @@ class MonitorNode(Node):
             self.rejected[f"{kind}-after-its-episode-closed"] += 1
             return False
         self.last_message[msg.episode_id] = time.monotonic()
-        ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id, getattr(msg, "round", 0))
+        # A shield message is one of several per pair and step: its round and kind tell them apart.
+        ident = (kind, msg.episode_id, msg.step, msg.sender_id, msg.receiver_id, getattr(msg, "round", 0),
+                 getattr(msg, "kind", 0))
         if ident in self.seen:
             self.rejected[f"{kind}-duplicate"] += 1
             return False

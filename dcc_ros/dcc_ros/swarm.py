@@ -194,10 +194,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--shield-top-priority", action="store_true",
                     help="cs-pibt: the top-priority agent always takes PIBT's distance order")
     ap.add_argument("--shield-rescue-after", type=int, default=DEFAULT_RESCUE_AFTER,
-                    help="cs-pibt: an agent no closer to its goal for this many steps starts a rescue: the expert's "
-                         "plan for a few steps (0: never)")
+                    help="an agent no closer to its goal for this many steps starts a rescue: cs-pibt: the expert's "
+                         "plan for a few steps; distributed: a local plan by that agent for its field of view "
+                         "(0: never)")
     ap.add_argument("--shield-rescue-steps", type=int, default=DEFAULT_RESCUE_STEPS,
-                    help="cs-pibt: steps of the expert's plan one rescue executes")
+                    help="steps of the plan one rescue executes")
     ap.add_argument("--shield-flood-rounds", type=int, default=DEFAULT_FLOOD_ROUNDS,
                     help="distributed: announce rounds (hops of neighbours an agent plans with)")
     ap.add_argument("--shield-commit-depth", type=int, default=DEFAULT_COMMIT_DEPTH,
@@ -278,7 +279,8 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
               "inject_drop_rate": args.inject_drop_rate, "inject_delay_s": args.inject_delay, "inject_seed": args.seed,
               "precreate_publishers": n <= 32, "inbox_readers": 2, "publish_goal_pose": args.pose_source == "robots",
               "shield": "distributed" if args.shield == "distributed" else "none",
-              "shield_stall_steps": args.shield_stall_steps, "shield_flood_rounds": args.shield_flood_rounds,
+              "shield_stall_steps": args.shield_stall_steps, "shield_rescue_after": args.shield_rescue_after,
+              "shield_rescue_steps": args.shield_rescue_steps, "shield_flood_rounds": args.shield_flood_rounds,
               "shield_commit_depth": args.shield_commit_depth, "shield_timeout_s": args.shield_timeout}
     # Pose noise of the simulated robots in proportion to the cell (the default is for 1 m cells).
     robots = {**defaults[FAKE_ROBOTS], "num_agents": n, "seed": args.seed,
