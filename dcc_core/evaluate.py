@@ -48,7 +48,7 @@ from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
 from dcc_core.protocol import COMM_MODES
 from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
 from dcc_core.trace import TraceWriter
-from dcc_core.world import MAPFWorld, default_max_steps
+from dcc_core.world import MAPFWorld, default_max_steps, fov_neighbours
 
 BUILTIN_POLICIES = ("expert", "follow")
 FORMS = ("batched", "per-agent")
@@ -201,6 +201,7 @@ class CaseResult:
     conflicts: int = 0
     local_plans: int = 0  # distributed: rescue plans agents made for their neighbourhood
     planned_agent_steps: int = 0  # distributed: agent-steps moved by such a plan
+    dcc_messages: int = 0  # distributed: DCC's own messages (a request or decline per FOV pair, a reply per request)
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
@@ -218,7 +219,7 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
         policy.reset(world)
     except NoPlanError:
         return CaseResult(case, False, world.max_steps, 0, time.perf_counter() - started, trace)
-    total_requests = conflicts = 0
+    total_requests = conflicts = dcc_messages = 0
     while not world.done and world.t < world.max_steps:
         positions = world.positions  # step() replaces the array, so this stays the "before" positions
         actions, requests = policy.act(world)
@@ -235,6 +236,8 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
                 raise RuntimeError(f"shielded step {world.t - 1} of case {case} collided")
             conflicts += int(result.collided.sum())  # the audit: reported, must stay 0
         total_requests += len(requests)
+        if guard is not None and shield.name == "distributed":
+            dcc_messages += sum(len(ids) for ids, _ in fov_neighbours(positions)) + len(requests)
         if trace is not None:
             trace.append((world.t - 1, positions, actions, result.rewards, requests, proposed))
     steps = world.t if world.done else world.max_steps
@@ -243,7 +246,7 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
                       guard.changed if guard is not None else 0, guard.rescued_steps if guard is not None else 0,
                       sum(t.messages for t in traffic), sum(t.bytes for t in traffic),
                       tuple(t.rounds for t in traffic), conflicts, getattr(guard, "local_plans", 0),
-                      getattr(guard, "planned_agent_steps", 0))
+                      getattr(guard, "planned_agent_steps", 0), dcc_messages)
 
 
 # Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
@@ -331,6 +334,7 @@ def _distributed_summary(results: Sequence[CaseResult], shield: ShieldConfig) ->
         "shield_commit_depth": shield.commit_depth,
         "shield_message_loss": shield.message_loss,
         "shield_messages_per_step": sum(r.shield_messages for r in results) / steps,
+        "dcc_messages_per_step": sum(r.dcc_messages for r in results) / steps,
         "shield_bytes_per_step": sum(r.shield_bytes for r in results) / steps,
         "shield_rounds_mean": float(rounds.mean()),
         "shield_rounds_p99": float(np.percentile(rounds, 99)),

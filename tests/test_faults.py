@@ -186,3 +186,31 @@ def test_fuzzing_node_changes_nothing(lively_policy: Path, eight_agents: Path, r
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+@pytest.fixture(scope="module")
+def sixteen_agents(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_test_set(tmp_path_factory.mktemp("faults16"), 16, 16, 8)
+
+
+def test_distributed_shield_under_loss_and_a_sigkill_never_conflicts(lively_policy: Path, sixteen_agents: Path,
+                                                                     ros_env: dict[str, str], tmp_path: Path) -> None:
+    """16 agent processes agreeing on their moves themselves, 10 % of every agent's incoming messages (DCC's and
+    the shield's) dropped and agent 3 SIGKILLed at step 6: the simulator's audit finds no conflict, every step is
+    on disk, and the dead agent stands still from its loss on."""
+    out = tmp_path / "o"
+    # The step deadline covers DCC's two bounded waits and the shield's four rounds (0.4 s each at most).
+    summary = kill_agent_mid_episode(lively_policy, sixteen_agents, out, ros_env, "--shield", "distributed",
+                                     "--inject-drop-rate", "0.1", "--shield-timeout", "0.4", "--step-deadline", "4",
+                                     steps=30)
+    assert summary["conflicts"] == 0
+    assert summary["steps"] == 30 or summary["success"]
+    assert [lost["agent"] for lost in summary["lost_agents"]] == [3]
+    trace = read_trace(out / "trace.jsonl")
+    assert len(trace) == summary["steps"]
+    assert all(r != -0.5 for rec in trace for r in rec["rewards"]), "an agreed move never collides"
+    assert all(rec["actions"][3] == 4 for rec in trace[summary["lost_agents"][0]["step"]:])
+    assert summary["agent_wait_timeouts"] > 0 and summary["shield_messages_per_step"] > 0
+    report("distributed shield, 10% loss and a SIGKILL, 16 processes", steps=summary["steps"],
+           conflicts=summary["conflicts"], step_ms_median=summary["step_time_ms"]["median"],
+           step_ms_p95=summary["step_time_ms"]["p95"])

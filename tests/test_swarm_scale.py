@@ -267,3 +267,23 @@ def test_discovery_server_runs_with_the_large_swarm_profile(lively_policy: Path,
     assert "Participant Type:   SERVER" in server_log, server_log
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["discovery"] == "server" and summary["steps"] == 6 and summary["timeouts"] == 0
+
+
+@scale
+def test_distributed_shield_at_64_processes_under_loss_and_a_sigkill_never_conflicts(
+        lively_policy: Path, sixty_four_agents: Path, ros_env: dict[str, str], tmp_path: Path) -> None:
+    """64 agent processes agree on their moves themselves with 10 % of their incoming messages dropped, and agent 3
+    is SIGKILLed at step 6: the simulator's audit finds no conflict and the episode completes."""
+    out = tmp_path / "o"
+    proc = start_killing(lively_policy, sixty_four_agents, out, ros_env, "--max-steps", "16", "--shield",
+                         "distributed", "--inject-drop-rate", "0.1", "--wait-timeout", "1.0", "--shield-timeout",
+                         "1.0")
+    output, _ = proc.communicate(timeout=900)
+    assert proc.returncode == 0, output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["conflicts"] == 0
+    assert summary["steps"] == 16 or summary["success"]
+    assert 3 in [lost["agent"] for lost in summary["lost_agents"]]
+    trace = read_trace(out / "trace.jsonl")
+    assert len(trace) == summary["steps"]
+    assert all(r != -0.5 for rec in trace for r in rec["rewards"]), "an agreed move never collides"
