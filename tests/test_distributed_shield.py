@@ -294,3 +294,23 @@ def test_the_shield_config_refuses_bad_distributed_settings() -> None:
     for bad in (dict(flood_rounds=0), dict(commit_depth=0), dict(message_loss=1.0), dict(message_loss=-0.1)):
         with pytest.raises(ValueError):
             ShieldConfig("distributed", **bad)
+
+
+def test_agents_taking_turns_on_adjacent_goals_are_rescued_with_neighbours_only() -> None:
+    """tests/test_shield_livelock.py's room (three agents; CS-PIBT sends two of them round their adjacent goals for
+    ever): the distributed shield falls into the same pattern without a rescue, and its local form of the rule
+    (an agent's goal visits do not count as progress) ends it with one local plan."""
+    from .test_shield_livelock import GOALS, ROOM, STARTS, shortest_path_q
+
+    def episode(rescue_after: int) -> tuple[bool, int, int]:
+        world = MAPFWorld(ROOM, STARTS, GOALS, 256)
+        shield = DistributedShield(GOALS, stall_steps=8, rescue_after=rescue_after, rescue_steps=16)
+        while not world.done and world.t < 256:
+            q = shortest_path_q(ROOM, world.goal_distances, world.positions)
+            actions = shield(world.positions, q, q.argmax(axis=1), fov=world.observe()[0])
+            assert not world.step(actions).collided.any()
+        return world.done, world.t, shield.local_plans
+
+    assert episode(0) == (False, 256, 0)
+    done, steps, plans = episode(24)
+    assert done and steps < 64 and plans >= 1

@@ -203,21 +203,28 @@ def test_shielded_swarm_trace_equals_shielded_in_process_rollout(rescue_after: s
     With a short rescue-after the simulator also executes rescue plans, and they match too."""
     test_set = instance_files[8]  # 12 agents on 16x16: the lively policy's moves collide here
     shield = ["--shield", "cs-pibt"] + (["--shield-rescue-after", rescue_after] if rescue_after else [])
-    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4", *shield)
-    assert done.returncode == 0, done.stdout + done.stderr
-    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, *shield,
-                   "--json", str(tmp_path / "eval.json"))
+    swarm, record = shielded_swarm_equals_eval(lively_policy, test_set, shield, ros_env, tmp_path)
     if rescue_after:
-        record = json.loads((tmp_path / "eval.json").read_text())
-        record = record[0] if isinstance(record, list) else record
         assert record["avg_shield_rescued_steps"] > 0, "the rescue should have run"
+    assert all(r != -0.5 for line in swarm for r in line["rewards"]), "a shielded step never collides"
+
+
+def shielded_swarm_equals_eval(policy: Path, test_set: Path, shield: list[str], ros_env: dict[str, str],
+                               tmp_path: Path) -> tuple[list[dict], dict]:
+    """Run the swarm and `dcc-eval --form per-agent` with the same shield flags; their traces must be equal line for
+    line, and the shield must have changed some move. Returns (the swarm's trace, dcc-eval's JSON record)."""
+    done = run_swarm(policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4", *shield)
+    assert done.returncode == 0, done.stdout + done.stderr
+    run_eval_trace(policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, *shield,
+                   "--json", str(tmp_path / "eval.json"))
     swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
     expected = read_trace(tmp_path / "eval.jsonl")
     assert len(swarm) == len(expected) > 0
     for got, want in zip(swarm, expected, strict=True):
         assert got == want, f"step {want['step']} differs"
     assert any(line["proposed"] != line["actions"] for line in swarm), "the shield should have changed a move"
-    assert all(r != -0.5 for line in swarm for r in line["rewards"]), "a shielded step never collides"
+    record = json.loads((tmp_path / "eval.json").read_text())
+    return swarm, record[0] if isinstance(record, list) else record
 
 
 @pytest.mark.parametrize(("index", "rescue_after"), [(8, None), (9, None), (8, "3")])
@@ -230,19 +237,8 @@ def test_distributed_shield_swarm_trace_equals_in_process_rollout(index: int, re
     local rescue plans (plan messages to the agents in their field of view), and they match too."""
     test_set = instance_files[index]
     shield = ["--shield", "distributed"] + (["--shield-rescue-after", rescue_after] if rescue_after else [])
-    done = run_swarm(lively_policy, test_set, tmp_path / "swarm", ros_env, "--agents-per-process", "4", *shield)
-    assert done.returncode == 0, done.stdout + done.stderr
-    run_eval_trace(lively_policy, test_set, tmp_path / "eval.jsonl", None, MAX_STEPS, *shield,
-                   "--json", str(tmp_path / "eval.json"))
-    swarm = read_trace(tmp_path / "swarm" / "trace.jsonl")
-    expected = read_trace(tmp_path / "eval.jsonl")
-    assert len(swarm) == len(expected) > 0
-    for got, want in zip(swarm, expected, strict=True):
-        assert got == want, f"step {want['step']} differs"
-    assert any(line["proposed"] != line["actions"] for line in swarm), "the shield should have changed a move"
+    _, record = shielded_swarm_equals_eval(lively_policy, test_set, shield, ros_env, tmp_path)
     summary = json.loads((tmp_path / "swarm" / "summary.json").read_text())
-    record = json.loads((tmp_path / "eval.json").read_text())
-    record = record[0] if isinstance(record, list) else record
     assert summary["conflicts"] == record["conflicts"] == 0
     if rescue_after:
         assert record["avg_shield_local_plans"] > 0 and record["avg_shield_planned_agent_steps"] > 0

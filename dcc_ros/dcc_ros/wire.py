@@ -221,51 +221,44 @@ class WireShield:
     mac: bytes
 
 
-def decode_shield(data: bytes) -> WireShield:
+def _leading_fields(data: bytes, layout: struct.Struct) -> tuple[int, bytes, tuple]:
+    """The fixed fields after the Header: (offset after them, their bytes, their values)."""
     pos = _body(data)
-    if pos + 14 > len(data):
+    if pos + layout.size > len(data):
         raise WireError("truncated")
-    fields = data[pos:pos + 14]
-    episode_id, step, sender, receiver, kind, rnd = _SHIELD.unpack(fields)
-    _, start, end = _seq_at(data, pos + 14, 1)
+    fields = data[pos:pos + layout.size]
+    return pos + layout.size, fields, layout.unpack(fields)
+
+
+def decode_shield(data: bytes) -> WireShield:
+    pos, fields, (episode_id, step, sender, receiver, kind, rnd) = _leading_fields(data, _SHIELD)
+    _, start, end = _seq_at(data, pos, 1)
     payload = data[start:end]
     return WireShield(episode_id, step, sender, receiver, kind, rnd, payload, b"S" + fields + payload,
                       _mac_at(data, end))
 
 
 def decode_request(data: bytes) -> WireRequest:
-    pos = _body(data)
-    if pos + 15 > len(data):
-        raise WireError("truncated")
-    fields = data[pos:pos + 15]
-    episode_id, step, sender, receiver, _, dx, dy = _REQ.unpack(fields)
-    if data[pos + 12] > 1:
+    pos, fields, (episode_id, step, sender, receiver, _, dx, dy) = _leading_fields(data, _REQ)
+    if fields[12] > 1:
         raise WireError("requested is not a bool")
-    count, start, end = _seq_at(data, pos + 15, 4)
+    count, start, end = _seq_at(data, pos, 4)
     vector = data[start:end]
-    return WireRequest(episode_id, step, sender, receiver, data[pos + 12] == 1, dx, dy,
+    return WireRequest(episode_id, step, sender, receiver, fields[12] == 1, dx, dy,
                        np.frombuffer(vector, dtype="<f4"), b"Q" + fields + vector, _mac_at(data, end))
 
 
 def decode_reply(data: bytes) -> WireReply:
-    pos = _body(data)
-    if pos + 14 > len(data):
-        raise WireError("truncated")
-    fields = data[pos:pos + 14]
-    episode_id, step, sender, receiver, dx, dy = _REP.unpack(fields)
-    count, start, end = _seq_at(data, pos + 14, 4)
+    pos, fields, (episode_id, step, sender, receiver, dx, dy) = _leading_fields(data, _REP)
+    count, start, end = _seq_at(data, pos, 4)
     vector = data[start:end]
     return WireReply(episode_id, step, sender, receiver, dx, dy, np.frombuffer(vector, dtype="<f4"),
                      b"R" + fields + vector, _mac_at(data, end))
 
 
 def decode_action(data: bytes) -> WireAction:
-    pos = _body(data)
-    if pos + 11 > len(data):
-        raise WireError("truncated")
-    fields = data[pos:pos + 11]
-    episode_id, step, agent_id, action = _ACT.unpack(fields)
-    _, q0, q1 = _seq_at(data, pos + 11, 4)
+    pos, fields, (episode_id, step, agent_id, action) = _leading_fields(data, _ACT)
+    _, q0, q1 = _seq_at(data, pos, 4)
     _, r0, r1 = _seq_at(data, q1, 2)
     _, t0, t1 = _seq_at(data, r1, 2)
     pos = (t1 + 3) & ~3
