@@ -367,6 +367,7 @@ class ShieldConfig:
             from dcc_core.distributed_shield import DistributedShield
 
             return DistributedShield(goals, self.stall_steps, self.flood_rounds, self.commit_depth,
-                                     message_loss=self.message_loss)
+                                     message_loss=self.message_loss, rescue_after=self.rescue_after,
+                                     rescue_steps=self.rescue_steps)
         return CSPIBTShield(grid, goals, dist, self.stall_steps, self.top_priority, self.rescue_after,
                             self.rescue_steps, self.rescue_iterations)
