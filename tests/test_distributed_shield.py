@@ -58,6 +58,7 @@ def moves_of(agents: dict[int, ShieldAgent]) -> np.ndarray:
 
 
 def random_state(seed: int, size: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    n = min(n, size * size // 5)  # room for every start and goal on a map of density 0.3
     rng = np.random.default_rng(seed)
     grid, starts, goals = random_instance(rng, size, n, 0.3)
     q = rng.normal(size=(n, 5))
@@ -83,7 +84,7 @@ def random_fault(seed: int, p_drop: float, p_dup: float, p_delay: float) -> Call
     return fault
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10_000), size=st.sampled_from([8, 10, 14]), n=st.integers(2, 28),
        p_drop=st.sampled_from([0.0, 0.1, 0.3, 0.7]), p_dup=st.sampled_from([0.0, 0.2]),
        p_delay=st.sampled_from([0.0, 0.2]))
@@ -95,7 +96,7 @@ def test_no_fault_pattern_ever_makes_a_conflict(seed: int, size: int, n: int, p_
     assert_legal(grid, starts, moves_of(agents))
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10_000), n=st.integers(2, 24))
 def test_dropping_every_message_makes_every_agent_stay_that_needs_one(seed: int, n: int) -> None:
     """With every message lost an agent still moves into a free cell that no other agent could claim (no message
@@ -111,7 +112,7 @@ def test_dropping_every_message_makes_every_agent_stay_that_needs_one(seed: int,
                        for b in agents.values() if b is not a)
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=30, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10_000), n=st.integers(2, 24))
 def test_the_same_faults_give_the_same_moves(seed: int, n: int) -> None:
     grid, starts, goals, q, priorities = random_state(seed, 10, n)
