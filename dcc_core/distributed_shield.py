@@ -53,6 +53,9 @@ from dcc_core.grid import ACTIONS, FOV_RADIUS, NUM_ACTIONS, STAY
 __all__ = [
     "DEFAULT_COMMIT_DEPTH",
     "DEFAULT_FLOOD_ROUNDS",
+    "DEFAULT_RESCUE_AFTER",
+    "DEFAULT_RESCUE_STEPS",
+    "DEFAULT_STALL_STEPS",
     "Commit",
     "DistributedShield",
     "Fault",
@@ -74,6 +77,11 @@ __all__ = [
 Cell = tuple[int, int]
 DEFAULT_FLOOD_ROUNDS = 2
 DEFAULT_COMMIT_DEPTH = 16
+# Shared with the central shield (dcc_core.shield); chosen on the validation sets (data/validation), see
+# docs/shield.md and docs/experiments.md.
+DEFAULT_STALL_STEPS = 8
+DEFAULT_RESCUE_AFTER = 24
+DEFAULT_RESCUE_STEPS = 16
 CONFLICT_RADIUS = 2  # Manhattan: two agents farther apart can neither claim one cell nor swap
 _GOLDEN = 0.6180339887498949
 PLAN_PRIORITY = 1e6  # added to the priority of an agent on a rescue plan

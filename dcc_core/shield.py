@@ -37,6 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dcc_core.distributed_shield import (
+    DEFAULT_COMMIT_DEPTH,
+    DEFAULT_FLOOD_ROUNDS,
+    DEFAULT_RESCUE_AFTER,
+    DEFAULT_RESCUE_STEPS,
+    DEFAULT_STALL_STEPS,
+)
 from dcc_core.expert import (
     PIBT,
     FlatInstance,
@@ -63,10 +70,7 @@ __all__ = [
 ]
 
 SHIELDS = ("none", "cs-pibt", "distributed")
-# Chosen on the validation sets (data/validation), see docs/shield.md.
-DEFAULT_STALL_STEPS = 8
-DEFAULT_RESCUE_AFTER = 24
-DEFAULT_RESCUE_STEPS = 16
+# The settings both shields share live with the distributed one, which the agents import without the planner.
 DEFAULT_RESCUE_ITERATIONS = 4000
 
 
@@ -338,8 +342,8 @@ class ShieldConfig:
     rescue_steps: int = DEFAULT_RESCUE_STEPS
     rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS
     # "distributed" (dcc_core.distributed_shield): announce rounds and the longest commit chain.
-    flood_rounds: int = 2
-    commit_depth: int = 16
+    flood_rounds: int = DEFAULT_FLOOD_ROUNDS
+    commit_depth: int = DEFAULT_COMMIT_DEPTH
     message_loss: float = 0.0  # in-process only: the share of shield messages dropped at random (seeded)
 
     def __post_init__(self) -> None:

@@ -35,6 +35,9 @@ from visualization_msgs.msg import Marker, MarkerArray
 from dcc_core.distributed_shield import (
     DEFAULT_COMMIT_DEPTH,
     DEFAULT_FLOOD_ROUNDS,
+    DEFAULT_RESCUE_AFTER,
+    DEFAULT_RESCUE_STEPS,
+    DEFAULT_STALL_STEPS,
     ShieldAgent,
     ShieldMemory,
     decode_payload,
@@ -46,7 +49,6 @@ from dcc_core.distributed_shield import (
 from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
 from dcc_core.protocol import COMM_MODES
-from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS
 
 from . import wire
 from .auth import swarm_key
