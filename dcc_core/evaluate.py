@@ -11,20 +11,20 @@
 Metrics per test set (the paper's): success rate (every agent on its goal before the step limit: 256 on
 maps up to 40x40, 386 beyond), average steps (a failed case counts the limit) and average
 communication count (request pairs per episode). ``--map``/``--scen`` run MovingAI benchmarks
-(``dcc_core.maps``): one set per ``--agents`` count, one case per scenario (its first N agents); the step
-limit goes by the map's size (``dcc_core.world.default_max_steps``) unless ``--max-steps``.
+(``dcc_core.data.maps``): one set per ``--agents`` count, one case per scenario (its first N agents); the step
+limit goes by the map's size (``dcc_core.world.mapf.default_max_steps``) unless ``--max-steps``.
 
 Policies implement ``EpisodePolicy`` (``reset`` per case, ``act`` per step returning actions and
 request pairs): a learned TorchScript policy or authors' state_dict (``dcc_core.policy.load_any_policy``),
 or the built-ins
-``expert`` (the centralized plan of ``dcc_core.expert.solve``, executed step by step; no plan within
+``expert`` (the centralized plan of ``dcc_core.planning.expert.solve``, executed step by step; no plan within
 the time limit counts as a failure) and ``follow`` (each agent steps along its own shortest path,
 ties broken by action order, no coordination).
 
 Outputs: a markdown table on stdout; with ``--json OUT``, OUT holds one JSON object for one test set
 or a list of objects (one per set, in the order given) for several, and OUT's stem gets a ``.md``
 table and a ``.png`` plot beside it. ``--trace OUT.jsonl`` writes the shared per-step trace
-(``dcc_core.trace``); with several test sets each gets its own file, ``OUT.<set name>.jsonl``.
+(``dcc_core.data.trace``); with several test sets each gets its own file, ``OUT.<set name>.jsonl``.
 """
 
 from __future__ import annotations
@@ -42,13 +42,21 @@ from typing import Protocol
 
 import numpy as np
 
-from dcc_core import expert, testsets
-from dcc_core.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
-from dcc_core.grid import ACTIONS, STAY, UNREACHABLE
-from dcc_core.protocol import COMM_MODES
-from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS, ShieldConfig
-from dcc_core.trace import TraceWriter
-from dcc_core.world import MAPFWorld, default_max_steps, fov_neighbours
+from dcc_core.data import testsets
+from dcc_core.data.trace import TraceStep, TraceWriter
+from dcc_core.episode import Episode
+from dcc_core.planning import expert
+from dcc_core.planning.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
+from dcc_core.planning.shield import (
+    DEFAULT_RESCUE_AFTER,
+    DEFAULT_RESCUE_STEPS,
+    DEFAULT_STALL_STEPS,
+    SHIELDS,
+    ShieldConfig,
+)
+from dcc_core.policy.protocol import COMM_MODES
+from dcc_core.world.grid import ACTIONS, STAY, UNREACHABLE
+from dcc_core.world.mapf import MAPFWorld, default_max_steps, fov_neighbours
 
 BUILTIN_POLICIES = ("expert", "follow")
 FORMS = ("batched", "per-agent")
@@ -92,7 +100,7 @@ class FollowPolicy:
 
 
 class ExpertPolicy:
-    """Executes the centralized plan of ``dcc_core.expert.solve`` (no communication)."""
+    """Executes the centralized plan of ``dcc_core.planning.expert.solve`` (no communication)."""
 
     def __init__(self, time_limit_s: float) -> None:
         self.time_limit_s = time_limit_s
@@ -179,11 +187,6 @@ def make_policy(spec: PolicySpec) -> EpisodePolicy:
     return LearnedPolicy(spec.name, spec.comm_mode, spec.form)
 
 
-# One trace step: (step, positions before it, actions applied, rewards, request pairs, the policy's own
-# actions under a shield or None); see dcc_core.trace.
-TraceStep = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
-
-
 @dataclass(frozen=True)
 class CaseResult:
     case: int
@@ -212,40 +215,29 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
     With a shield, the policy's actions are its proposals: the shield turns them (through the policy's Q
     values, ``last_q``) into the applied ones, which the world's rules then never need to undo."""
     started = time.perf_counter()
-    world = MAPFWorld(grid, starts, goals, max_steps)
+    episode = Episode(grid, starts, goals, max_steps, shield)
+    world = episode.world
     trace: list[TraceStep] | None = [] if record_trace else None
-    guard = shield.make(world.grid, world.goals, world.goal_distances) if shield is not None else None
     try:
         policy.reset(world)
     except NoPlanError:
         return CaseResult(case, False, world.max_steps, 0, time.perf_counter() - started, trace)
-    total_requests = conflicts = dcc_messages = 0
-    while not world.done and world.t < world.max_steps:
-        positions = world.positions  # step() replaces the array, so this stays the "before" positions
+    dcc_messages = 0
+    while not episode.over:
         actions, requests = policy.act(world)
-        proposed = None
-        if guard is not None:
-            q = getattr(policy, "last_q", None)
-            if q is None:
-                raise ValueError("a shield needs a policy with Q values (a learned policy)")
-            extra = {"fov": world.observe()[0]} if shield.name == "distributed" else {}
-            proposed, actions = actions, guard(positions, q, actions, **extra)
-        result = world.step(actions)
-        if guard is not None and result.collided.any():  # the shield promises conflict-free moves
-            if shield.name != "distributed":
-                raise RuntimeError(f"shielded step {world.t - 1} of case {case} collided")
-            conflicts += int(result.collided.sum())  # the audit: reported, must stay 0
-        total_requests += len(requests)
-        if guard is not None and shield.name == "distributed":
-            dcc_messages += sum(len(ids) for ids, _ in fov_neighbours(positions)) + len(requests)
+        step = episode.step(actions, getattr(policy, "last_q", None), requests)
+        if episode.conflicts.count and not episode.distributed:  # the central shield promises conflict-free moves
+            raise RuntimeError(f"shielded step {step.t} of case {case} collided")
+        if episode.distributed:
+            dcc_messages += sum(len(ids) for ids, _ in fov_neighbours(step.positions)) + len(requests)
         if trace is not None:
-            trace.append((world.t - 1, positions, actions, result.rewards, requests, proposed))
-    steps = world.t if world.done else world.max_steps
+            trace.append(step.trace_step)
+    guard = episode.shield
     traffic = getattr(guard, "step_stats", [])
-    return CaseResult(case, world.done, steps, total_requests, time.perf_counter() - started, trace,
-                      guard.changed if guard is not None else 0, guard.rescued_steps if guard is not None else 0,
+    return CaseResult(case, world.done, episode.steps, episode.requests, time.perf_counter() - started, trace,
+                      episode.shield_changes, episode.shield_rescued_steps,
                       sum(t.messages for t in traffic), sum(t.bytes for t in traffic),
-                      tuple(t.rounds for t in traffic), conflicts, getattr(guard, "local_plans", 0),
+                      tuple(t.rounds for t in traffic), episode.conflicts.count, getattr(guard, "local_plans", 0),
                       getattr(guard, "planned_agent_steps", 0), dcc_messages)
 
 
@@ -421,7 +413,7 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
             results[set_index].append(result)
             if writers is not None:
                 for step, positions, actions, rewards, requests, proposed in result.trace:
-                    writers[set_index].write(result.case, step, positions, actions, rewards, requests.tolist(),
+                    writers[set_index].write(result.case, step, positions, actions, rewards, requests,
                                              proposed)
             bar.update()
     finally:
@@ -530,7 +522,7 @@ def load_sets(paths: Sequence[Path], cases: int | None) -> list[TestSet]:
 def scenario_sets(map_path: Path, scen_paths: Sequence[Path], agent_counts: Sequence[int],
                   cases: int | None) -> list[TestSet]:
     """One set per agent count: every scenario's first N agents on the map (the MovingAI convention)."""
-    from dcc_core import maps
+    from dcc_core.data import maps
 
     grid = maps.read_movingai_map(map_path)
     scenarios = [maps.read_scenario(path) for path in scen_paths[:cases]]

@@ -28,8 +28,8 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from dcc_core.trace import read_trace  # noqa: E402
-from dcc_core.world import resolve_moves  # noqa: E402
+from dcc_core.data.trace import read_trace  # noqa: E402
+from dcc_core.world.mapf import resolve_moves  # noqa: E402
 
 # Saturated edge colours, far from every agent colour (a pastel palette), so an edge is never mistaken
 # for an agent and a test can find an edge by its colour.

@@ -1,9 +1,9 @@
 #!/usr/bin/env python
-"""Benchmark the centralized expert (``dcc_core.expert.solve``, LaCAM) against plain PIBT.
+"""Benchmark the centralized expert (``dcc_core.planning.expert.solve``, LaCAM) against plain PIBT.
 
 For every agent count it solves the cases of ``{m}length_{n}agents_{d}density.pth`` in ``--testsets``
-(``.pth`` or ``.pth.gz``; where neither exists, ``--cases`` instances drawn by ``dcc_core.instances`` from a fixed
-seed, said so in the table), replays every plan through ``dcc_core.world.resolve_moves`` and prints a
+(``.pth`` or ``.pth.gz``; where neither exists, ``--cases`` instances drawn by ``dcc_core.data.instances`` from a fixed
+seed, said so in the table), replays every plan through ``dcc_core.world.mapf.resolve_moves`` and prints a
 markdown table: success rate, average steps (a failure counts the episode limit, as in the paper),
 median / p95 solve time, and the paper's centralized ODrM* steps for reference.
 
@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dcc_core import expert, testsets
-from dcc_core.grid import distance_maps
-from dcc_core.instances import random_instance
-from dcc_core.world import default_max_steps, resolve_moves
+from dcc_core.data import testsets
+from dcc_core.data.instances import random_instance
+from dcc_core.planning import expert
+from dcc_core.world.grid import distance_maps
+from dcc_core.world.mapf import default_max_steps, resolve_moves
 
 # Paper, Table "average steps", density 0.3: the centralized ODrM* on 40x40 and 80x80 maps.
 ODRM_STEPS = {

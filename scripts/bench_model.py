@@ -37,10 +37,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dcc_core.instances import random_instance
-from dcc_core.model import DCCNet, make_lively
+from dcc_core.data.instances import random_instance
 from dcc_core.policy import Policy, export_policy, load_policy, per_agent_step
-from dcc_core.world import MAPFWorld
+from dcc_core.policy.model import DCCNet, make_lively
+from dcc_core.world.mapf import MAPFWorld
 
 AUTHORS_MS_AT_64 = 26.0  # authors' batched code, 64 agents, one thread, untrained weights (published figure)
 PER_AGENT_LIMIT = 2.0  # the sum of per-agent work for a step must stay within 2x of the batched form

@@ -178,9 +178,9 @@ def in_process(policy_path: Path, test_set: Path, mode: str, max_steps: int) -> 
     CPU ms per agent-step (the per-agent calls alone, summed over the episode, over agents x steps)."""
     import torch
 
-    from dcc_core import testsets
+    from dcc_core.data import testsets
     from dcc_core.policy import configure_determinism, load_policy
-    from dcc_core.world import MAPFWorld
+    from dcc_core.world.mapf import MAPFWorld
 
     configure_determinism(1)
     policy = load_policy(policy_path)

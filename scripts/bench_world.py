@@ -1,4 +1,4 @@
-"""Benchmark dcc_core.world.MAPFWorld against a straightforward per-agent-loop reference.
+"""Benchmark dcc_core.world.mapf.MAPFWorld against a straightforward per-agent-loop reference.
 
 ``ReferenceWorld`` below is a plain transliteration of the authors' environment (Python loops over
 agents and cells, numpy used only for storage): it is the baseline measured in the same run, and
@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcc_core.grid import ACTIONS, FOV_RADIUS, STAY
-from dcc_core.instances import random_instance
-from dcc_core.world import MAPFWorld, Rewards
+from dcc_core.data.instances import random_instance
+from dcc_core.world.grid import ACTIONS, FOV_RADIUS, STAY
+from dcc_core.world.mapf import MAPFWorld, Rewards
 
 _UNREACHABLE = 2**31 - 1
 

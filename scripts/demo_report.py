@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from dcc_core.data.trace import TraceWriter, read_trace
 from dcc_core.evaluate import EpisodePolicy, PolicySpec, make_policy, run_case
-from dcc_core.protocol import RR_NUM_NEIGHBOURS
+from dcc_core.policy.protocol import RR_NUM_NEIGHBOURS
 from dcc_core.render import Renderer, make_panel
-from dcc_core.trace import TraceWriter, read_trace
-from dcc_core.world import MAPFWorld, default_max_steps, fov_neighbours
+from dcc_core.world.mapf import MAPFWorld, default_max_steps, fov_neighbours
 
 
 class Ticking:

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcc_core import testsets
-from dcc_core.expert import PIBTLabeler
-from dcc_core.model import DCCNet
+from dcc_core.data import testsets
+from dcc_core.planning.expert import PIBTLabeler
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.export import net_from_checkpoint
-from dcc_core.world import MAPFWorld
+from dcc_core.world.mapf import MAPFWorld
 
 
 @dataclass

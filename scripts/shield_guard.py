@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from dcc_core.evaluate import PolicySpec, evaluate, load_sets
-from dcc_core.shield import SHIELDS, ShieldConfig
+from dcc_core.planning.shield import SHIELDS, ShieldConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -25,7 +25,7 @@ DEFAULT_SETS = [ROOT / "data/validation/seed11/40length_32agents_0.3density.pth.
 
 
 def judge(path: Path, weights: str, sets: list[Path], cases: int) -> dict:
-    from dcc_core import testsets
+    from dcc_core.data import testsets
     from dcc_core.train.export import net_from_checkpoint
     from dcc_core.train.quick_eval import evaluate_net
 

@@ -95,8 +95,8 @@ def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Weights under which agents move and request each other (default-scale weights would not)."""
     import torch
 
-    from dcc_core.model import DCCNet, make_lively
     from dcc_core.policy import export_policy
+    from dcc_core.policy.model import DCCNet, make_lively
 
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("policy") / "lively.pt"
@@ -106,8 +106,8 @@ def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def make_test_set(folder: Path, map_size: int, agents: int, seed: int, density: float = 0.2) -> Path:
     """A one-case test set (published format) of a seeded random instance."""
-    from dcc_core.instances import random_instance
-    from dcc_core.testsets import save
+    from dcc_core.data.instances import random_instance
+    from dcc_core.data.testsets import save
 
     path = folder / f"{map_size}length_{agents}agents_{density}density_seed{seed}.pth"
     save(path, [random_instance(np.random.default_rng(seed), map_size, agents, density)])

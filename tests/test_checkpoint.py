@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from dcc_core.checkpoint import main, read_state_dict
-from dcc_core.model import DCCNet, make_lively
 from dcc_core.policy import load_any_policy, load_policy
+from dcc_core.policy.checkpoint import main, read_state_dict
+from dcc_core.policy.model import DCCNet, make_lively
 from tests.test_model import world_states
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,7 +101,7 @@ def test_policy_file_as_source_is_refused(net: DCCNet, tmp_path: Path, capsys: p
 def test_console_script_exits_non_zero_with_one_line(net: DCCNet, tmp_path: Path) -> None:
     src = _save(_broken(net, "missing"), tmp_path / "bad.pth")
     script = shutil.which("dcc-import-checkpoint", path=str(Path(sys.executable).parent))
-    command = [script] if script else [sys.executable, "-m", "dcc_core.checkpoint"]
+    command = [script] if script else [sys.executable, "-m", "dcc_core.policy.checkpoint"]
     done = subprocess.run([*command, str(src), str(tmp_path / "x.pt")], capture_output=True, text=True,
                           timeout=120, cwd=ROOT)
     assert done.returncode == 1

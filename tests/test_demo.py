@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dcc_core.trace import read_trace
+from dcc_core.data.trace import read_trace
 from tests.conftest import BIN, ROOT, make_test_set
 
 MAX_STEPS = 10

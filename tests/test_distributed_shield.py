@@ -1,4 +1,4 @@
-"""Tests of dcc_core.distributed_shield: the agents' own rounds (announce, intent, commit) in one process.
+"""Tests of dcc_core.planning.distributed_shield: the agents' own rounds (announce, intent, commit) in one process.
 
 Properties over random instances and random message faults per (round, sender, receiver): no vertex or swap
 conflict ever; every message dropped makes every agent with a neighbour stay; the same faults give the same moves;
@@ -15,7 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dcc_core import evaluate
-from dcc_core.distributed_shield import (
+from dcc_core.data.instances import random_instance
+from dcc_core.planning.distributed_shield import (
     Commit,
     DistributedShield,
     Intent,
@@ -31,10 +32,9 @@ from dcc_core.distributed_shield import (
     run_rounds,
     step_action,
 )
-from dcc_core.grid import distance_maps
-from dcc_core.instances import random_instance
-from dcc_core.shield import ShieldConfig, cs_pibt
-from dcc_core.world import MAPFWorld, resolve_moves
+from dcc_core.planning.shield import ShieldConfig, cs_pibt
+from dcc_core.world.grid import distance_maps
+from dcc_core.world.mapf import MAPFWorld, resolve_moves
 
 from .test_shield import corridor_with_pocket, greedy_q
 

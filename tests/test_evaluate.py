@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dcc_core import evaluate, testsets
-from dcc_core.grid import distance_maps
-from dcc_core.instances import random_instance
-from dcc_core.trace import read_trace
-from dcc_core.world import MAPFWorld
+from dcc_core import evaluate
+from dcc_core.data import testsets
+from dcc_core.data.instances import random_instance
+from dcc_core.data.trace import read_trace
+from dcc_core.world.grid import distance_maps
+from dcc_core.world.mapf import MAPFWorld
 
 CONTRACT_KEYS = {"test_set", "policy", "comm_mode", "cases", "success_rate", "avg_steps", "avg_requests"}
 
@@ -211,8 +212,8 @@ def test_bad_input_from_the_console_script_has_no_traceback(tiny_sets: list[Path
 @pytest.fixture(scope="module")
 def lively_policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A randomly initialised exported policy whose agents move and request each other."""
-    from dcc_core.model import DCCNet, make_lively
     from dcc_core.policy import export_policy
+    from dcc_core.policy.model import DCCNet, make_lively
 
     return export_policy(make_lively(DCCNet(), seed=3), tmp_path_factory.mktemp("policy") / "lively.pt")
 
@@ -319,7 +320,7 @@ def test_authors_state_dict_runs_like_the_exported_policy(tmp_path: Path, crowde
     """dcc-eval --policy takes a state_dict in the authors' format (their 128000.pth) as well."""
     import torch
 
-    from dcc_core.model import DCCNet, make_lively
+    from dcc_core.policy.model import DCCNet, make_lively
 
     torch.save(make_lively(DCCNet(), seed=3).state_dict(), tmp_path / "128000.pth")
     _, from_pth = run_learned(tmp_path / "128000.pth", crowded_set, tmp_path / "pth", "--form", "per-agent")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dcc_core import expert
-from dcc_core.grid import ACTIONS, distance_maps
-from dcc_core.instances import random_instance
-from dcc_core.world import MAPFWorld, resolve_moves
+from dcc_core.data.instances import random_instance
+from dcc_core.planning import expert
+from dcc_core.world.grid import ACTIONS, distance_maps
+from dcc_core.world.mapf import MAPFWorld, resolve_moves
 
 
 def parse_map(text: str) -> tuple[np.ndarray, dict[str, tuple[int, int]]]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from dcc_core.trace import read_trace
+from dcc_core.data.trace import read_trace
 
 from .conftest import BIN, make_test_set, run_eval_trace, run_swarm, swarm_command
 
@@ -92,23 +92,28 @@ def test_killed_agent_is_respawned_and_rejoins(lively_policy: Path, eight_agents
                             stderr=subprocess.STDOUT, text=True)
     wait_for_steps(out / "trace.jsonl", 6)
     agent_process(proc, 3).send_signal(signal.SIGKILL)
-    # The launcher restarts it; the simulator says when it acts again.
+    # The launcher restarts it; the new process says when it has matched its peers again.
+    log = out / "logs" / "dcc_agent_3.log"
     deadline = time.monotonic() + 180
-    while time.monotonic() < deadline and "agent 3 is back" not in (out / "logs" / "sim.log").read_text():
+    while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
         time.sleep(0.2)
-    wait_for_steps(out / "trace.jsonl", sum(1 for _ in (out / "trace.jsonl").open()) + 5)
+    killed_at = sum(1 for _ in (out / "trace.jsonl").open())
+    wait_for_steps(out / "trace.jsonl", killed_at + 5)
     proc.send_signal(signal.SIGINT)
     output, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, output
     assert "respawning dcc_agent_3" in output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["finished"] is False, "the interrupted episode still has its record"
+    # Forked from the zygote, the new process is often back before the step deadline, so the simulator need not
+    # have declared it lost; the launcher records the death and the restart either way.
+    assert [(r["process"], r["agents"], r["exit"]) for r in summary["respawns"]] == [("dcc_agent_3", [3], -9)]
     lost = [entry for entry in summary["lost_agents"] if entry["agent"] == 3]
     back = [entry for entry in summary["rejoined_agents"] if entry["agent"] == 3]
-    assert lost and back and back[0]["step"] > lost[0]["step"]
+    assert len(lost) == len(back) and all(b["step"] > lo["step"] for lo, b in zip(lost, back, strict=True))
     trace = read_trace(out / "trace.jsonl")
     assert len(trace) == summary["steps"]
-    assert any(rec["actions"][3] != 4 for rec in trace[back[0]["step"]:]), "the respawned agent acts again"
+    assert any(rec["actions"][3] != 4 for rec in trace[killed_at + 2:]), "the respawned agent acts again"
     report("agent SIGKILLed and respawned", steps=summary["steps"], lost=lost, rejoined=back,
            timeouts=summary["timeouts"], step_ms_median=summary["step_time_ms"]["median"])
 

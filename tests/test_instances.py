@@ -1,4 +1,4 @@
-"""Tests of dcc_core.instances: the random instance generator and the training curriculum."""
+"""Tests of dcc_core.data.instances: the random instance generator and the training curriculum."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcc_core.instances import (
+from dcc_core.data.instances import (
     Curriculum,
     CurriculumConfig,
     NoRoomError,

@@ -12,9 +12,9 @@ import pytest
 import yaml
 from PIL import Image
 
-from dcc_core import maps, testsets
-from dcc_core.trace import read_trace
-from dcc_core.world import MAPFWorld, default_max_steps
+from dcc_core.data import maps, testsets
+from dcc_core.data.trace import read_trace
+from dcc_core.world.mapf import MAPFWorld, default_max_steps
 
 from .conftest import BIN
 

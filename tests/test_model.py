@@ -16,9 +16,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from dcc_core.instances import random_instance
-from dcc_core.model import COMM_MODES, NUM_PARAMETERS, DCCNet, count_parameters, make_lively
-from dcc_core.world import MAPFWorld
+from dcc_core.data.instances import random_instance
+from dcc_core.policy.model import COMM_MODES, NUM_PARAMETERS, DCCNet, count_parameters, make_lively
+from dcc_core.world.mapf import MAPFWorld
 
 Q_TOLERANCE = 1e-5
 

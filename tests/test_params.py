@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS
+from dcc_core.planning.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS
 from dcc_ros.agent_node import AgentConfig
 from dcc_ros.fake_robots import FakeRobotsConfig
 from dcc_ros.monitor_node import MonitorConfig
@@ -34,7 +34,8 @@ from .conftest import BIN
 
 PROCS = Path(__file__).parent / "ros_procs"
 DEFAULTS = load_defaults()
-# The shield's tuning stays dcc_core.shield's (dcc-eval shares it): the simulator's only fields not in the file.
+# The shield's tuning stays dcc_core.planning.shield's (dcc-eval shares it): the simulator's only fields not in
+# the file.
 SHIELD_TUNING = {"shield_stall_steps": DEFAULT_STALL_STEPS, "shield_rescue_after": DEFAULT_RESCUE_AFTER,
                  "shield_rescue_steps": DEFAULT_RESCUE_STEPS}
 # Parameters of an agent process beside its AgentConfig (agent_ids is each process's own, not a default).

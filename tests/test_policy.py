@@ -12,7 +12,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from dcc_core.model import COMM_MODES, DCCNet, make_lively
 from dcc_core.policy import (
     METADATA_FILE,
     DCCPolicy,
@@ -23,6 +22,7 @@ from dcc_core.policy import (
     per_agent_step,
     policy_metadata,
 )
+from dcc_core.policy.model import COMM_MODES, DCCNet, make_lively
 from tests.test_model import StepInputs, world_states
 
 Q_TOLERANCE = 1e-5
@@ -301,9 +301,9 @@ def test_load_any_policy_converts_a_state_dict(lively_net: DCCNet, policy: Polic
 ROLLOUT_SCRIPT = """
 import hashlib, sys
 import numpy as np, torch
-from dcc_core.instances import random_instance
+from dcc_core.data.instances import random_instance
 from dcc_core.policy import configure_determinism, load_policy, per_agent_step
-from dcc_core.world import MAPFWorld
+from dcc_core.world.mapf import MAPFWorld
 configure_determinism(1)
 policy = load_policy(sys.argv[1])
 if sys.argv[2] == "other-history":  # a robot's policy has seen other shapes before; must not matter

@@ -10,11 +10,11 @@ import numpy as np
 from matplotlib.colors import to_rgb
 from PIL import Image
 
-from dcc_core.instances import random_instance
+from dcc_core.data.instances import random_instance
+from dcc_core.data.trace import TraceWriter, read_trace, trace_record
 from dcc_core.render import REPLY_COLOR, REQUEST_COLOR, Renderer, make_panel
 from dcc_core.render import main as render_main
-from dcc_core.trace import TraceWriter, read_trace, trace_record
-from dcc_core.world import MAPFWorld
+from dcc_core.world.mapf import MAPFWorld
 
 
 def _write_instance(path: Path, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray) -> Path:

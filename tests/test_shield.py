@@ -1,4 +1,4 @@
-"""Tests of dcc_core.shield (CS-PIBT over the policy's Q values): hand-built standoffs that freeze the world's
+"""Tests of dcc_core.planning.shield (CS-PIBT over the policy's Q values): hand-built standoffs that freeze the world's
 own rule, and properties over random instances (no vertex or swap conflict, top choices kept wherever the others'
 moves leave them free, legal proposals untouched, determinism)."""
 
@@ -13,10 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dcc_core import evaluate
-from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
-from dcc_core.instances import random_instance
-from dcc_core.shield import CSPIBTShield, ShieldConfig, cs_pibt
-from dcc_core.world import MAPFWorld, resolve_moves
+from dcc_core.data.instances import random_instance
+from dcc_core.planning.shield import CSPIBTShield, ShieldConfig, cs_pibt
+from dcc_core.world.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
+from dcc_core.world.mapf import MAPFWorld, resolve_moves
 
 from .conftest import BIN
 
@@ -273,7 +273,7 @@ def test_run_case_with_the_shield_records_proposed_and_applied_actions() -> None
 
 
 def test_dcc_eval_shield_flags(lively_policy, tmp_path) -> None:  # noqa: ANN001
-    from dcc_core.testsets import save
+    from dcc_core.data.testsets import save
 
     grid = corridor_with_pocket()
     test_set = tmp_path / "7length_2agents_0.3density.pth"

@@ -1,4 +1,4 @@
-"""The central shield's group rule (``dcc_core.shield.GroupStall``): agents that take turns on their goals.
+"""The central shield's group rule (``dcc_core.planning.shield.GroupStall``): agents that take turns on their goals.
 
 The hand-built instance is a room two cells wide and four long (no obstacles), three agents:
 
@@ -27,9 +27,9 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from dcc_core.grid import ACTIONS, NUM_ACTIONS
-from dcc_core.shield import DEFAULT_RESCUE_AFTER, CSPIBTShield, GroupStall
-from dcc_core.world import MAPFWorld
+from dcc_core.planning.shield import DEFAULT_RESCUE_AFTER, CSPIBTShield, GroupStall
+from dcc_core.world.grid import ACTIONS, NUM_ACTIONS
+from dcc_core.world.mapf import MAPFWorld
 
 from .conftest import VENV_PYTHON
 

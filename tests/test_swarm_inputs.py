@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dcc_core import testsets
-from dcc_core.trace import read_trace
+from dcc_core.data import testsets
+from dcc_core.data.trace import read_trace
 
 from .conftest import BIN, MAX_STEPS, run_eval_trace, run_swarm
 from .test_maps import LAB_ORIGIN, ROOM_MAP, ROOM_SCENS, draw_lab, lab_grid, poses_file

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from dcc_core.trace import read_trace
+from dcc_core.data.trace import read_trace
 
 from .conftest import make_test_set, run_eval_trace, run_swarm, swarm_command
 

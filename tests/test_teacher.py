@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from dcc_core.grid import STAY
-from dcc_core.instances import Curriculum, CurriculumConfig, random_instance
-from dcc_core.model import DCCNet
-from dcc_core.teacher import PlanningTeacher, TeacherConfig, plan_labels
+from dcc_core.data.instances import Curriculum, CurriculumConfig, random_instance
+from dcc_core.planning.teacher import PlanningTeacher, TeacherConfig, plan_labels
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.common import Collector, CollectorConfig
 from dcc_core.train.config import ImitationConfig, check
-from dcc_core.world import MAPFWorld
+from dcc_core.world.grid import STAY
+from dcc_core.world.mapf import MAPFWorld
 
 
 def _instance(seed: int = 3, size: int = 16, agents: int = 12):

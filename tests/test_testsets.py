@@ -1,4 +1,4 @@
-"""Tests of dcc_core.testsets: format round trip, every malformed-file rejection, the CLI, committed data."""
+"""Tests of dcc_core.data.testsets: format round trip, every malformed-file rejection, the CLI, committed data."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dcc_core import testsets
-from dcc_core.instances import random_instance
+from dcc_core.data import testsets
+from dcc_core.data.instances import random_instance
+from dcc_core.planning import expert
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "testsets"
 PROJECT_SETS = [(40, n) for n in (4, 8, 16, 32, 64)] + [(80, n) for n in (4, 8, 16, 32, 64, 128)]
@@ -232,15 +233,15 @@ def test_unsolvable_cases_finds_agents_that_must_pass_in_a_dead_end() -> None:
     grid[0, :] = 0  # a second component with a third, free agent
     stuck = (grid, np.array([[3, 0], [3, 2], [0, 0]]), np.array([[3, 1], [2, 0], [0, 3]]))
     passable = (grid, np.array([[3, 0], [3, 2], [0, 0]]), np.array([[2, 0], [3, 1], [0, 3]]))  # no passing
-    assert testsets.unsolvable_cases([passable, stuck, passable]) == [1]
-    assert testsets.unsolvable_cases([stuck], max_cells=3) == []  # components over max_cells are not searched
+    assert expert.unsolvable_cases([passable, stuck, passable]) == [1]
+    assert expert.unsolvable_cases([stuck], max_cells=3) == []  # components over max_cells are not searched
 
 
 def test_project_sets_hold_the_unsolvable_cases_the_expert_fails() -> None:
     # The expert's only failures on the project's 40x40 sets (success 0.995 at 4 agents, 0.990 at 64).
     for agents, expected in ((4, [148]), (64, [9, 130])):
         cases = testsets.load(DATA_DIR / testsets.testset_filename(40, agents, 0.3, compressed=True))
-        assert testsets.unsolvable_cases(cases) == expected
+        assert expert.unsolvable_cases(cases) == expected
 
 
 def test_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:

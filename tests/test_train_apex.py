@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dcc_core.instances import CurriculumConfig
-from dcc_core.model import DCCNet
+from dcc_core.data.instances import CurriculumConfig
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.config import ApexConfig, ReplayConfig
 from dcc_core.train.finetune import epsilon_ladder
 

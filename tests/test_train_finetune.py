@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dcc_core.instances import CurriculumConfig
+from dcc_core.data.instances import CurriculumConfig
 from dcc_core.train.common import margin_loss, to_tensors, unroll
 from dcc_core.train.config import FinetuneConfig, ReplayConfig
 from dcc_core.train.finetune import FinetuneTrainer

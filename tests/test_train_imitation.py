@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from dcc_core.instances import CurriculumConfig, random_instance
-from dcc_core.model import DCCNet, make_lively
+from dcc_core.data.instances import CurriculumConfig, random_instance
+from dcc_core.policy.model import DCCNet, make_lively
 from dcc_core.train.common import Collector, CollectorConfig, to_tensors, unroll
 from dcc_core.train.config import ImitationConfig
 from dcc_core.train.imitation import ImitationTrainer
 from dcc_core.train.replay import EpisodeRecorder, PrioritizedSequenceReplay
-from dcc_core.world import MAPFWorld
+from dcc_core.world.mapf import MAPFWorld
 
 
 def _tiny_config(**overrides) -> ImitationConfig:
@@ -64,7 +64,7 @@ def test_unroll_with_replayed_masks_reproduces_the_actor():
 
 
 def test_curriculum_advances_from_collected_episodes():
-    from dcc_core.instances import Curriculum
+    from dcc_core.data.instances import Curriculum
 
     curriculum = Curriculum(CurriculumConfig(start_agents=1, start_size=10, window=3, pass_rate=0.9))
     collector = Collector(CollectorConfig(num_envs=3, chunk_len=8, burn_in=0, n_step=0, label_with_expert=True),
@@ -79,7 +79,7 @@ def test_curriculum_advances_from_collected_episodes():
 
 
 def test_failed_episode_is_restarted_from_before_it_stalled():
-    from dcc_core.instances import Curriculum
+    from dcc_core.data.instances import Curriculum
 
     curriculum = Curriculum(CurriculumConfig(start_agents=3, start_size=10, window=50, pass_rate=0.9))
     config = CollectorConfig(num_envs=1, chunk_len=8, burn_in=0, n_step=0, label_with_expert=True,

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dcc_core.data.instances import random_instance
 from dcc_core.evaluate import LearnedPolicy, run_case
-from dcc_core.instances import random_instance
 
 POLICY = Path(__file__).resolve().parents[1] / "models" / "dcc_policy.pt"
 

@@ -15,7 +15,7 @@ import pytest
 from dcc_msgs.msg import Action, Observation, Reply, Request, ShieldMessage
 from rclpy.serialization import deserialize_message, serialize_message
 
-from dcc_core.distributed_shield import Commit, Intent, Kind, ShieldView, decode_payload, encode_payload
+from dcc_core.planning.distributed_shield import Commit, Intent, Kind, ShieldView, decode_payload, encode_payload
 from dcc_ros import wire
 from dcc_ros.auth import MAC_SIZE, _fields, sign, verify
 from dcc_ros.codec import decode_observation as decode_observation_msg

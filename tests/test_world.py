@@ -1,4 +1,4 @@
-"""Tests of dcc_core.world: each conflict rule by hand, invariants and agreement with the reference
+"""Tests of dcc_core.world.mapf: each conflict rule by hand, invariants and agreement with the reference
 loops (scripts/bench_world.py) over random instances, observation layout against a plain BFS oracle."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcc_core.grid import ACTIONS, STAY
-from dcc_core.instances import random_instance
-from dcc_core.world import MAPFWorld, Rewards, fov_neighbours, resolve_moves
+from dcc_core.data.instances import random_instance
+from dcc_core.world.grid import ACTIONS, STAY
+from dcc_core.world.mapf import MAPFWorld, Rewards, fov_neighbours, resolve_moves
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 REWARDS = Rewards()

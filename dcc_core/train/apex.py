@@ -19,8 +19,8 @@ import numpy as np
 import ray
 import torch
 
-from dcc_core.instances import Curriculum, Setting
-from dcc_core.model import DCCNet
+from dcc_core.data.instances import Curriculum, Setting
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.common import (
     Collector,
     CollectorConfig,

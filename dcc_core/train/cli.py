@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dcc_core.protocol import COMM_MODES
+from dcc_core.policy.protocol import COMM_MODES
 from dcc_core.train.config import flag_name
 
 ALGORITHMS = ("imitation", "finetune", "apex")
@@ -160,7 +160,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "quick-eval":
         import torch
 
-        from dcc_core import testsets
+        from dcc_core.data import testsets
         from dcc_core.train.export import net_from_checkpoint
         from dcc_core.train.quick_eval import evaluate_net
 
@@ -189,7 +189,11 @@ def _run(args: argparse.Namespace) -> int:
     config = _apply_overrides(config, args)
     cfg.check(config)
     run_dir = args.runs_dir / config.name
-    if args.command == "imitation":
+    if args.command == "imitation" and config.teacher == "shield":
+        from dcc_core.train import shield_teacher
+
+        shield_teacher.run(config, run_dir, resume=args.resume, init_from=args.init_from)
+    elif args.command == "imitation":
         from dcc_core.train import imitation
 
         imitation.run(config, run_dir, resume=args.resume, init_from=args.init_from)

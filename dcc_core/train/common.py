@@ -17,14 +17,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dcc_core.expert import PIBTLabeler
-from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
-from dcc_core.instances import Curriculum, CurriculumConfig, Setting, random_instance
-from dcc_core.model import DCCNet
-from dcc_core.protocol import HIDDEN_SIZE
-from dcc_core.teacher import PlanningTeacher, TeacherConfig
+from dcc_core.data.instances import Curriculum, CurriculumConfig, Setting, random_instance
+from dcc_core.planning.expert import PIBTLabeler
+from dcc_core.planning.teacher import PlanningTeacher, TeacherConfig
+from dcc_core.policy.model import DCCNet
+from dcc_core.policy.protocol import HIDDEN_SIZE
 from dcc_core.train.replay import Chunk, EpisodeRecorder, SequenceBatch, last_action_onehot
-from dcc_core.world import MAPFWorld
+from dcc_core.world.grid import NUM_ACTIONS, OBS_SHAPE
+from dcc_core.world.mapf import MAPFWorld
 
 # ---- the learner's forward pass over replayed windows -------------------------------------------------
 
@@ -76,8 +76,10 @@ def margin_loss(q: torch.Tensor, labels: torch.Tensor, learned: torch.Tensor,
     return ((qm + bonus).max(-1).values - qm.gather(-1, label.unsqueeze(-1)).squeeze(-1)).mean(), mask
 
 
-def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:
-    """Q values (B, W, n, 5) of every window step, with the actor's request masks replayed.
+def unroll(net: DCCNet, batch: TensorBatch, premessage: bool = False) -> Any:
+    """Q values (B, W, n, 5) of every window step, with the actor's request masks replayed; with
+    ``premessage``, also the Q head on the GRU output before the message rounds (what the decision causal
+    unit compares), as a pair (q, q_pre).
 
     The encoder runs once over all real (step, agent) rows; the burn-in steps (the first ``burn_in``
     window positions) run without gradient, and an item's recurrent state is loaded from its stored
@@ -100,7 +102,7 @@ def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:
     hidden0 = batch.hidden0.reshape(bsz * n, -1).to(dtype)
     h = torch.zeros_like(hidden0)
     real = rows.reshape(bsz, width * n)
-    qs = []
+    qs, pre = [], []
     for w in range(width):
         with torch.set_grad_enabled(w >= split and torch.is_grad_enabled()):
             load = batch.start[:, w].repeat_interleave(n).unsqueeze(1)
@@ -110,8 +112,12 @@ def unroll(net: DCCNet, batch: TensorBatch) -> torch.Tensor:
             keep = real[:, w * n:(w + 1) * n].reshape(bsz * n, 1)
             h = torch.where(keep, e2, h)
             qs.append(net.q_values(h).view(bsz, n, NUM_ACTIONS))
+            if premessage:
+                pre.append(net.q_values(e).view(bsz, n, NUM_ACTIONS))
         if w == split - 1:
             h = h.detach()
+    if premessage:
+        return torch.stack(qs, dim=1), torch.stack(pre, dim=1)
     return torch.stack(qs, dim=1)
 
 
@@ -166,7 +172,7 @@ class CollectorConfig:
     large_team_prob: float = 0.0
     large_team_max: int = 32
     # "pibt": one-step PIBT with running priorities labels every step, and ``expert_prob`` is per step.
-    # "plan": ``dcc_core.teacher.PlanningTeacher`` (LaCAM plans from the learner's configuration); the teacher
+    # "plan": ``dcc_core.planning.teacher.PlanningTeacher`` (LaCAM plans from the learner's configuration); the teacher
     # drives whole windows of ``teacher.horizon`` steps with probability ``expert_prob`` each time it replans.
     teacher: str = "pibt"
     teacher_config: TeacherConfig = field(default_factory=TeacherConfig)
@@ -175,6 +181,11 @@ class CollectorConfig:
     # rose most (MAPF-GPT-DDG's window), the teacher driving their first ``ddg_expert_steps`` steps.
     ddg_prob: float = 0.0
     ddg_expert_steps: int = 32
+    # Chance that a new episode is a crowd: a small dense map (side uniform in crowd_sizes) with a team uniform in
+    # crowd_agents, far more agent-agent interactions per CPU-second than 40x40 maps with few agents.
+    crowd_prob: float = 0.0
+    crowd_sizes: tuple[int, int] = (16, 24)
+    crowd_agents: tuple[int, int] = (16, 64)
 
 
 @dataclass
@@ -185,7 +196,7 @@ class Collector:
     ``expert_prob`` for the PIBT teacher, by windows for the planning teacher), else the network's greedy
     action with epsilon-random replacement (agent 0 only, or each agent). Visited states are labelled by the
     teacher when ``label_with_expert``: PIBT (with the swap technique) run alongside the rollout
-    (``dcc_core.expert.PIBTLabeler``), or the planning teacher (``dcc_core.teacher.PlanningTeacher``).
+    (``dcc_core.planning.expert.PIBTLabeler``), or the planning teacher (``dcc_core.planning.teacher.PlanningTeacher``).
     """
 
     config: CollectorConfig
@@ -213,6 +224,8 @@ class Collector:
             slot.expert_left = self.config.ddg_expert_steps
             return slot
         settings = self.curriculum.settings
+        if self.config.crowd_prob > 0 and self.rng.random() < self.config.crowd_prob:
+            return self._crowd_slot()
         if self.config.large_team_prob > 0 and self.rng.random() < self.config.large_team_prob:
             agents = int(self.rng.integers(max(a for a, _ in settings) + 1, self.config.large_team_max + 1))
             size = max(s for _, s in settings)
@@ -243,6 +256,26 @@ class Collector:
         return _EnvSlot(world, setting, torch.zeros(world.num_agents, HIDDEN_SIZE),
                         EpisodeRecorder(self.config.chunk_len, self.config.burn_in, self.config.n_step), labeler,
                         hard_start=hard_start, large_team=large_team)
+
+    def _crowd_slot(self) -> _EnvSlot:
+        """A crowd episode (``crowd_prob``); the team shrinks until the drawn map has room for it."""
+        (lo_size, hi_size), (lo_agents, hi_agents) = self.config.crowd_sizes, self.config.crowd_agents
+        size = int(self.rng.integers(lo_size, hi_size + 1))
+        agents = int(self.rng.integers(lo_agents, hi_agents + 1))
+        while True:
+            try:
+                instance = random_instance(self.rng, size, agents)
+                break
+            except ValueError:  # a dense draw on a small map: fewer agents rather than a failed episode
+                if agents <= 1:
+                    raise
+                agents = max(1, agents * 3 // 4)
+        # Not a curriculum setting: the curriculum's pass rates stay those of its own draws.
+        return self._slot((agents, size), *instance, large_team=True)
+
+    def _label(self, s: _EnvSlot, b: int, q: torch.Tensor) -> np.ndarray | None:
+        """This step's labels for slot ``s`` (index ``b`` of the batched Q values ``q``); None: no labeler."""
+        return None if s.labeler is None else s.labeler(s.world.positions)
 
     def _keep_hard_start(self, s: _EnvSlot) -> None:
         """Remember a failed episode's configuration ``hard_start_rewind`` steps before its last move."""
@@ -304,7 +337,7 @@ class Collector:
         stats: list[EpisodeStat] = []
         for b, s in enumerate(self.slots):
             world, k = s.world, s.world.num_agents
-            labels = None if s.labeler is None else s.labeler(world.positions)
+            labels = self._label(s, b, q)
             if self._expert_acts(s, labels, expert_prob):
                 actions = labels.copy()
             else:

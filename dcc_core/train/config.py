@@ -12,8 +12,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from dcc_core.instances import CurriculumConfig
-from dcc_core.teacher import TeacherConfig
+from dcc_core.data.instances import CurriculumConfig
+from dcc_core.planning.teacher import TeacherConfig
 
 
 @dataclass
@@ -71,6 +71,40 @@ class ApexConfig:
 
 
 @dataclass
+class ShieldTeacherConfig:
+    """``--teacher shield``: labels from CS-PIBT over the learner's own Q values (``dcc_core.train.shield_teacher``)."""
+
+    # Share of each batch's sequences drawn from the one-step PIBT stream the shipped weights came from; the rest
+    # from the shield stream. Kept the majority, as MAPF-GPT-DDG keeps its original data.
+    pibt_share: float = 0.7
+    dataset_capacity: int = 8192  # the shield stream's own dataset, in learnable steps
+    # The shield's settings, as ``dcc-eval --shield cs-pibt`` runs it (``dcc_core.planning.shield.ShieldConfig``).
+    stall_steps: int = 8
+    rescue_after: int = 24  # 0: no rescue
+    rescue_steps: int = 16
+    rescue_iterations: int = 4000
+    label_on_goal: bool = False  # also label agents standing on their goals (by default only off-goal agents)
+
+
+@dataclass
+class GuardConfig:
+    """The guard rails of a run (``dcc_core.train.guard``): validation with rollback, and a probe of flips."""
+
+    val_every: int = 0  # > 0: validate every that many updates (and at the start); 0: no validation
+    # Comma-separated validation files; only data/validation is accepted, never the test sets.
+    val_sets: str = ("data/validation/seed11/40length_32agents_0.3density.pth.gz,"
+                     "data/validation/seed12/40length_64agents_0.3density.pth.gz")
+    val_cases: int = 0  # first that many cases of each set; 0: all
+    # Roll back to the best checkpoint, and cut the rate by lr_cut, after this many validations in a row fell by
+    # more than rollback_se standard errors (of the difference) below the best.
+    rollback_se: float = 2.0
+    rollback_patience: int = 2
+    lr_cut: float = 0.5
+    probe_windows: int = 8  # fixed windows per stream whose greedy actions are compared with those at the start
+    probe_every: int = 20  # updates between probe checks
+
+
+@dataclass
 class ImitationConfig:
     """DAgger through the whole recurrent, communicating network (local recipe, stage 1)."""
 
@@ -88,9 +122,15 @@ class ImitationConfig:
     lr: float = 5e-4
     lr_final: float = 0.0  # > 0: lr decays by cosine from `lr` to this over `lr_decay_updates` after resume
     lr_decay_updates: int = 0
+    # > 0: the rate rises linearly from a tenth of ``lr`` to ``lr`` over this many updates before the decay; a fresh
+    # Adam's first steps are its largest (its moments start at zero), and they land on trained weights.
+    lr_warmup_updates: int = 0
     ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (exported with --weights ema)
     grad_clip: float = 40.0
     temperature: float = 0.1  # CE is on Q / temperature so Q gaps stay near return scale
+    # > 0: add this times the same cross-entropy on the pre-message Q (the head on the GRU output before the
+    # message rounds), whose argmax the decision causal unit compares: otherwise no loss targets it.
+    premessage_weight: float = 0.0
     beta_start: float = 1.0  # probability of executing the expert's action per env step
     beta_end: float = 0.0
     beta_decay_updates: int = 600
@@ -110,12 +150,20 @@ class ImitationConfig:
     large_team_max: int = 32
     stall_steps: int = 0  # > 0: label agents stalled that long off goal with an order they can observe
     # "pibt": one-step PIBT labels every state (beta per step); "plan": the planning teacher (LaCAM plans from the
-    # learner's own configuration, ``dcc_core.teacher``), beta per window of ``plan.horizon`` steps.
+    # learner's own configuration, ``dcc_core.planning.teacher``), beta per window of ``plan.horizon`` steps.
     teacher: str = "pibt"
     plan: TeacherConfig = field(default_factory=TeacherConfig)
     expert_episode_prob: float = 0.0  # "plan": share of episodes that are the teacher's own trajectories
     ddg_prob: float = 0.0  # "plan": share of episodes restarting a learner episode's worst window (MAPF-GPT-DDG)
     ddg_expert_steps: int = 32  # the teacher drives that many steps of such a restart
+    shield: ShieldTeacherConfig = field(default_factory=ShieldTeacherConfig)
+    # > 0: that share of episodes is a crowd, a small dense map with a large team (``CollectorConfig.crowd_prob``).
+    crowd_prob: float = 0.0
+    crowd_min_size: int = 16
+    crowd_max_size: int = 24
+    crowd_min_agents: int = 16
+    crowd_max_agents: int = 64
+    guard: GuardConfig = field(default_factory=GuardConfig)
     # The expert drives early episodes, so the learner meets the big settings sooner with a short window.
     curriculum: CurriculumConfig = field(default_factory=lambda: CurriculumConfig(window=20, pass_rate=0.8))
 
@@ -188,12 +236,15 @@ class FinetuneConfig:
 
 # Fields that are shares or rates in [0, 1], and counts or divisors that must be positive; every other
 # number must be finite and >= 0 (no field of these configs takes a negative value).
-_UNIT_INTERVAL = {"pass_rate", "beta", "beta_start", "beta_end", "ema_decay", "gamma", "lr_gamma"}
-TEACHERS = ("pibt", "plan")
+_UNIT_INTERVAL = {"pass_rate", "beta", "beta_start", "beta_end", "ema_decay", "gamma", "lr_gamma", "pibt_share",
+                  "lr_cut"}
+TEACHERS = ("pibt", "plan", "shield")
 _POSITIVE = {"num_envs", "batch_size", "seq_len", "chunk_len", "capacity", "dataset_capacity", "num_threads",
              "num_actors", "temperature", "imitation_temperature", "window", "size_step", "start_agents",
              "start_size", "max_agents", "max_size", "hidden_size", "learn_len", "horizon",
-             "relabel_every", "time_limit_s", "max_plan_steps"}
+             "relabel_every", "time_limit_s", "max_plan_steps", "crowd_min_size", "crowd_max_size",
+             "crowd_min_agents", "crowd_max_agents", "rescue_steps", "rescue_iterations", "rollback_patience",
+             "probe_windows", "probe_every"}
 
 
 def flag_name(path: str) -> str:
@@ -223,6 +274,26 @@ def check(config: Any, prefix: str = "") -> None:
     if teacher not in TEACHERS:
         raise ValueError(f"--teacher must be one of {', '.join(TEACHERS)}, got {teacher!r}")
     _check_large_teams(config)
+    _check_crowds(config)
+    guard = getattr(config, "guard", None)
+    if guard is not None and guard.val_every > 0:
+        for name in guard.val_sets.split(","):
+            # Checkpoints are chosen on the validation sets only; the test sets are run once, for the shipped file.
+            if "data/validation/" not in name.replace("\\", "/"):
+                raise ValueError(f"--guard-val-sets must name files under data/validation, got {name!r}")
+
+
+def _check_crowds(config: Any) -> None:
+    """ValueError unless the crowd ranges are ordered and the smallest crowd map can hold the largest crowd."""
+    if getattr(config, "crowd_prob", 0.0) <= 0:
+        return
+    for low, high in (("crowd_min_size", "crowd_max_size"), ("crowd_min_agents", "crowd_max_agents")):
+        if getattr(config, low) > getattr(config, high):
+            raise ValueError(f"{flag_name(high)} must be >= {flag_name(low)} ({getattr(config, low)}), "
+                             f"got {getattr(config, high)}")
+    if 2 * config.crowd_max_agents > config.crowd_min_size ** 2 // 2:
+        raise ValueError(f"--crowd-max-agents must leave half of a {config.crowd_min_size}x{config.crowd_min_size} "
+                         f"map free for starts and goals, got {config.crowd_max_agents}")
 
 
 def _check_large_teams(config: Any) -> None:

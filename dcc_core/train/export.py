@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from dcc_core.model import DCCNet
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.common import load_checkpoint, save_atomic
 
 # What a compact checkpoint keeps: fp32 weights (~7.9 MB) and the small state. The optimizer moments and

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcc_core.instances import Curriculum
-from dcc_core.model import DCCNet
+from dcc_core.data.instances import Curriculum
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.common import (
     Collector,
     CollectorConfig,

@@ -2,7 +2,7 @@
 
 Read top to bottom: roll out the learner (the expert's joint action replaces it with a probability beta
 that decays to 0), label every visited state with the expert's one-step action (PIBT with running
-priorities and the swap technique, ``dcc_core.expert.PIBTLabeler``), aggregate the labelled chunks in a
+priorities and the swap technique, ``dcc_core.planning.expert.PIBTLabeler``), aggregate the labelled chunks in a
 FIFO dataset, and train on sequences: burn-in from the stored hidden state, then truncated BPTT over
 ``seq_len`` steps with the recurrent state, both communication rounds, and the request masks the
 rollout's own decision causal unit chose (replayed, like the paper's learner). The loss is
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcc_core.instances import Curriculum
-from dcc_core.model import DCCNet
+from dcc_core.data.instances import Curriculum
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.common import (
     Collector,
     CollectorConfig,
@@ -58,17 +58,8 @@ class ImitationTrainer:
         self.curriculum = Curriculum(config.curriculum)
         self.dataset = PrioritizedSequenceReplay(
             capacity=config.dataset_capacity, chunk_len=config.seq_len, burn_in=config.burn_in, n_step=0,
-            max_agents=config.large_team_max if config.large_team_prob > 0 else config.curriculum.max_agents,
-            alpha=config.priority_alpha, beta=0.0, seed=config.seed)
-        self.collector = Collector(
-            CollectorConfig(num_envs=config.num_envs, chunk_len=config.seq_len, burn_in=config.burn_in,
-                            n_step=0, comm_mode=config.comm_mode, label_with_expert=True,
-                            frontier_prob=config.frontier_prob, hard_start_prob=config.hard_start_prob,
-                            large_team_prob=config.large_team_prob, large_team_max=config.large_team_max,
-                            stall_steps=config.stall_steps, teacher=config.teacher, teacher_config=config.plan,
-                            expert_episode_prob=config.expert_episode_prob, ddg_prob=config.ddg_prob,
-                            ddg_expert_steps=config.ddg_expert_steps),
-            self.curriculum, self.rng)
+            max_agents=max_team(config), alpha=config.priority_alpha, beta=0.0, seed=config.seed)
+        self.collector = Collector(collector_config(config), self.curriculum, self.rng)
         self.updates = 0
         self.counters = Counters()
         self.ema = WeightAverage(self.net, config.ema_decay) if config.ema_decay > 0 else None
@@ -97,14 +88,21 @@ class ImitationTrainer:
         """Mean cross-entropy, accuracy, and each learned step's largest cross-entropy over its agents
         (B, seq_len), the step's priority when ``priority_alpha`` > 0."""
         tb = to_tensors(batch)
-        q = unroll(self.net, tb)  # (B, W, n, 5)
-        per_entry, mask = imitation_loss(q, tb.labels, tb.learn[:, :, None] & tb.agent_mask[:, None, :],
-                                         self.config.temperature, reduction="none")
+        learned = tb.learn[:, :, None] & tb.agent_mask[:, None, :]
+        if self.config.premessage_weight > 0:
+            q, q_pre = unroll(self.net, tb, premessage=True)  # (B, W, n, 5) each
+        else:
+            q, q_pre = unroll(self.net, tb), None
+        per_entry, mask = imitation_loss(q, tb.labels, learned, self.config.temperature, reduction="none")
         accuracy = float((q[mask].argmax(-1) == tb.labels[mask]).float().mean())
         entry = torch.zeros(mask.shape)
         entry[mask] = per_entry.detach()
         window = slice(batch.burn_in, batch.burn_in + batch.index.shape[1])
-        return per_entry.mean(), accuracy, entry.amax(-1)[:, window].numpy()
+        loss = per_entry.mean()
+        if q_pre is not None:
+            loss = loss + self.config.premessage_weight * imitation_loss(q_pre, tb.labels, learned,
+                                                                         self.config.temperature)[0]
+        return loss, accuracy, entry.amax(-1)[:, window].numpy()
 
     def update(self) -> dict[str, float]:
         self.net.train()
@@ -128,12 +126,9 @@ class ImitationTrainer:
         return f"acc {metrics['accuracy']:.3f} beta {metrics['beta']:.2f}" + self.counters.restarts()
 
     def current_lr(self) -> float:
-        """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` from this run's start."""
-        c = self.config
-        if c.lr_final <= 0 or c.lr_decay_updates <= 0:
-            return c.lr
-        frac = min(1.0, (self.updates - self.lr_start_update) / c.lr_decay_updates)
-        return c.lr_final + 0.5 * (c.lr - c.lr_final) * (1.0 + math.cos(math.pi * frac))
+        """Constant ``lr``, or a cosine decay to ``lr_final`` over ``lr_decay_updates`` from this run's start,
+        after a linear warm-up from ``lr / 10`` over ``lr_warmup_updates``."""
+        return scheduled_lr(self.config, self.updates - self.lr_start_update)
 
     # ---- checkpoints ----------------------------------------------------------------------------
     def state_dict(self, with_dataset: bool = False) -> dict[str, Any]:
@@ -163,8 +158,8 @@ class ImitationTrainer:
         self.updates = int(counters.pop("updates", 0))
         self.counters = Counters(**counters)
         # A resume that changes the schedule starts its decay here; one that keeps it continues it.
-        same_schedule = all(state.get("config", {}).get(k) == getattr(self.config, k)
-                            for k in ("lr", "lr_final", "lr_decay_updates"))
+        same_schedule = all(state.get("config", {}).get(k, 0) == getattr(self.config, k)
+                            for k in ("lr", "lr_final", "lr_decay_updates", "lr_warmup_updates"))
         self.lr_start_update = state.get("lr_start_update", 0) if same_schedule else self.updates
         if self.ema is not None:
             self.ema.load(state)
@@ -176,6 +171,42 @@ class ImitationTrainer:
 
     def save(self, path: Path) -> None:
         save_atomic(self.state_dict(self.save_dataset), path)
+
+
+def max_team(config: ImitationConfig) -> int:
+    """The largest team any episode of ``config`` can have (the dataset's agent axis)."""
+    teams = [config.curriculum.max_agents]
+    if config.large_team_prob > 0:
+        teams.append(config.large_team_max)
+    if config.crowd_prob > 0:
+        teams.append(config.crowd_max_agents)
+    return max(teams)
+
+
+def collector_config(config: ImitationConfig, teacher: str | None = None) -> CollectorConfig:
+    """The collector of ``config``'s expert stream (``teacher``: another labeler's name for a second stream)."""
+    teacher = config.teacher if teacher is None else teacher
+    return CollectorConfig(
+        num_envs=config.num_envs, chunk_len=config.seq_len, burn_in=config.burn_in, n_step=0,
+        comm_mode=config.comm_mode, label_with_expert=True, frontier_prob=config.frontier_prob,
+        hard_start_prob=config.hard_start_prob, large_team_prob=config.large_team_prob,
+        large_team_max=config.large_team_max, stall_steps=config.stall_steps,
+        teacher="pibt" if teacher == "shield" else teacher, teacher_config=config.plan,
+        expert_episode_prob=config.expert_episode_prob, ddg_prob=config.ddg_prob,
+        ddg_expert_steps=config.ddg_expert_steps, crowd_prob=config.crowd_prob,
+        crowd_sizes=(config.crowd_min_size, config.crowd_max_size),
+        crowd_agents=(config.crowd_min_agents, config.crowd_max_agents))
+
+
+def scheduled_lr(config: ImitationConfig, since_start: int) -> float:
+    """The rate ``since_start`` updates into a schedule: warm-up, then constant or a cosine decay."""
+    c = config
+    if c.lr_warmup_updates > 0 and since_start < c.lr_warmup_updates:
+        return c.lr * (0.1 + 0.9 * since_start / c.lr_warmup_updates)
+    if c.lr_final <= 0 or c.lr_decay_updates <= 0:
+        return c.lr
+    frac = min(1.0, (since_start - c.lr_warmup_updates) / c.lr_decay_updates)
+    return c.lr_final + 0.5 * (c.lr - c.lr_final) * (1.0 + math.cos(math.pi * frac))
 
 
 def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None,

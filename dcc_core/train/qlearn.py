@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcc_core.model import DCCNet
+from dcc_core.policy.model import DCCNet
 from dcc_core.train.common import TensorBatch, imitation_loss, margin_loss, to_tensors, unroll
 from dcc_core.train.replay import SequenceBatch, nstep_targets
 

@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from dcc_core.model import DCCNet
-from dcc_core.world import MAPFWorld
+from dcc_core.policy.model import DCCNet
+from dcc_core.world.mapf import MAPFWorld
 
 
 @torch.no_grad()

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcc_core.grid import NUM_ACTIONS, OBS_SHAPE
-from dcc_core.protocol import HIDDEN_SIZE
+from dcc_core.policy.protocol import HIDDEN_SIZE
+from dcc_core.world.grid import NUM_ACTIONS, OBS_SHAPE
 
 OBS_BITS = int(np.prod(OBS_SHAPE))
 OBS_BYTES = (OBS_BITS + 7) // 8

@@ -1,7 +1,7 @@
 # The defaults of every dcc_ros node, one section per node (ros2 params-file form:
 # `dcc_sim --ros-args --params-file dcc_ros/config/swarm.yaml`). dcc-swarm and launch/swarm.launch.py start
 # from these values, their flags and launch arguments override them; the nodes' own defaults equal them
-# (dcc_ros.params; tests/test_params.py). The shield's tuning (stall and rescue steps) is dcc_core.shield's,
+# (dcc_ros.params; tests/test_params.py). The shield's tuning (stall and rescue steps) is dcc_core.planning.shield's,
 # shared with dcc-eval, so it is not repeated here. Floats keep their ".0": a parameter's type is fixed.
 dcc_sim:
   ros__parameters:

@@ -32,7 +32,7 @@ from rclpy.node import Node
 from std_msgs.msg import Bool
 from visualization_msgs.msg import Marker, MarkerArray
 
-from dcc_core.distributed_shield import (
+from dcc_core.planning.distributed_shield import (
     DEFAULT_COMMIT_DEPTH,
     DEFAULT_FLOOD_ROUNDS,
     DEFAULT_RESCUE_AFTER,
@@ -46,9 +46,9 @@ from dcc_core.distributed_shield import (
     make_agent,
     step_action,
 )
-from dcc_core.grid import NUM_ACTIONS
 from dcc_core.policy import configure_determinism, load_any_policy
-from dcc_core.protocol import COMM_MODES
+from dcc_core.policy.protocol import COMM_MODES
+from dcc_core.world.grid import NUM_ACTIONS
 
 from . import wire
 from .auth import swarm_key
@@ -135,7 +135,7 @@ class AgentConfig:
     inject_seed: int = 0
     inbox_readers: int = 1  # readers each inbox publisher must match before "ready" (2: the peer and a monitor)
     # "distributed": after deciding, agree on a conflict-free joint move with the neighbours over the shield
-    # topic (dcc_core.distributed_shield); "none": send the policy's action (the simulator's rule applies).
+    # topic (dcc_core.planning.distributed_shield); "none": send the policy's action (the simulator's rule applies).
     shield: str = "none"
     shield_stall_steps: int = DEFAULT_STALL_STEPS
     shield_rescue_after: int = DEFAULT_RESCUE_AFTER  # no closer for this many steps: lead a local rescue plan
@@ -515,7 +515,7 @@ class AgentNode(Node):
         if self.marker_pub is not None:
             self.marker_pub.publish(self._markers(work))
 
-    # --- the distributed shield's rounds (dcc_core.distributed_shield.ShieldAgent over the shield topic) ----
+    # --- the distributed shield's rounds (dcc_core.planning.distributed_shield.ShieldAgent over the shield topic) ----
     def _new_shield_memory(self) -> ShieldMemory:
         c = self.shield_config
         return ShieldMemory(self.agent_id, c.shield_stall_steps, c.shield_rescue_after, c.shield_rescue_steps)

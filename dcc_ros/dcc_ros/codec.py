@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from dcc_msgs.msg import Observation
 
-from dcc_core.grid import FOV_RADIUS, OBS_SHAPE
-from dcc_core.protocol import HIDDEN_SIZE
+from dcc_core.policy.protocol import HIDDEN_SIZE
+from dcc_core.world.grid import FOV_RADIUS, OBS_SHAPE
 
 MESSAGE_SIZE = HIDDEN_SIZE  # a message is one hidden-state vector
 FOV_LEN = int(np.prod(OBS_SHAPE))

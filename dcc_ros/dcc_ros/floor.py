@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from dcc_core.grid import NUM_ACTIONS
-from dcc_core.trace import read_trace
+from dcc_core.data.trace import read_trace
+from dcc_core.world.grid import NUM_ACTIONS
 
 from .codec import MESSAGE_SIZE
 

@@ -1,6 +1,6 @@
 """Which MAPF instance the simulator runs: a test-set case, an instance file, or a seeded random instance.
 
-`dcc-swarm --map` resolves MovingAI maps and scenarios and nav2 map_server maps (`dcc_core.maps`) before any
+`dcc-swarm --map` resolves MovingAI maps and scenarios and nav2 map_server maps (`dcc_core.data.maps`) before any
 node starts, so a bad file is refused in one line by the launcher, and hands the simulator the result as an
 instance file (`.npz` of grid, starts and goals, the format of the simulator's own `instance_path`) with the
 cell size and origin as the simulator's `resolution`, `origin_x` and `origin_y` parameters.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dcc_core.instances import random_instance
+from dcc_core.data.instances import random_instance
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ def write_instance_file(path: str | Path, instance: SwarmInstance) -> Path:
 
 def read_instance_file(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(grid, starts, goals) of an instance file; ValueError naming the file when it lacks a part or is invalid."""
-    from dcc_core.world import binary_grid, instance_problem
+    from dcc_core.world.mapf import binary_grid, instance_problem
 
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -54,7 +54,7 @@ def map_instance(map_path: str | Path, agents: int, seed: int, scen: str | None 
                  cell_size: float | None = None, poses: str | None = None) -> SwarmInstance:
     """The instance of `dcc-swarm --map`: a MovingAI `.map` with `--scen` (its first `agents` agents) or
     random agents, or a nav2 map YAML at `cell_size` metres with agents from `poses` (metres) or random."""
-    from dcc_core import maps
+    from dcc_core.data import maps
 
     map_path = Path(map_path)
     if map_path.suffix.lower() in (".yaml", ".yml"):
@@ -83,7 +83,7 @@ def load_instance(test_set: str, case: int, map_size: int, num_agents: int, seed
     if instance_file:
         return read_instance_file(instance_file)
     if test_set:
-        from dcc_core.testsets import load
+        from dcc_core.data.testsets import load
 
         if not Path(test_set).exists():
             raise FileNotFoundError(f"test set {test_set} does not exist")

@@ -1,7 +1,7 @@
 """`dcc_sim`: the step-synchronous grid-world simulator of the swarm.
 
 Publishes the map (nav_msgs/OccupancyGrid, transient local), every agent's Observation of step t, collects
-the agents' Actions of step t, applies the world rules of `dcc_core.world` and repeats until all agents
+the agents' Actions of step t, applies the world rules of `dcc_core.world.mapf` and repeats until all agents
 stand on their goals or the step limit. A step advances when every live agent has acted or when the
 per-step deadline passes (a missing agent stays put; that is counted and logged). The trace of every step
 is written (and flushed) to `trace_path` in the format of `dcc-eval --trace`.
@@ -18,30 +18,31 @@ from pathlib import Path
 
 import numpy as np
 from dcc_msgs.msg import Action, EpisodeStatus, Observation
-from geometry_msgs.msg import Pose, PoseArray, PoseStamped
+from geometry_msgs.msg import Pose, PoseArray
 from nav_msgs.msg import OccupancyGrid
 from rclpy.executors import Executor
 from rclpy.node import Node
 from std_msgs.msg import Bool
 
-from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY
-from dcc_core.shield import (
+from dcc_core.data.trace import TraceWriter
+from dcc_core.episode import Episode
+from dcc_core.planning.shield import (
     DEFAULT_RESCUE_AFTER,
     DEFAULT_RESCUE_STEPS,
     DEFAULT_STALL_STEPS,
-    CSPIBTShield,
     ShieldConfig,
 )
-from dcc_core.trace import TraceWriter
-from dcc_core.world import MAPFWorld, fov_neighbours
+from dcc_core.world.grid import NUM_ACTIONS, STAY
+from dcc_core.world.mapf import MAPFWorld, fov_neighbours
 
 from . import wire
 from .auth import swarm_key
 from .drops import DropCounter
-from .geometry import cell_center, point_to_cell
+from .geometry import cell_center
 from .instance_source import load_instance
 from .params import declare_config
-from .qos import EVENT_QOS, INBOX_QOS, LATCHED_QOS
+from .pose_source import RobotPoses
+from .qos import INBOX_QOS, LATCHED_QOS
 from .runtime import run_node, spin_while
 from .topics import (
     COMMANDED_TOPIC,
@@ -52,7 +53,6 @@ from .topics import (
     action_topic,
     observation_topic,
     ready_topic,
-    robot_pose_topic,
 )
 
 
@@ -110,7 +110,7 @@ class SimConfig:
     # geometry_msgs/PoseStamped on /agent_<i>/pose, mapped through the map's origin and resolution.
     pose_source: str = "grid"
     robot_deadline_s: float = 30.0
-    # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.shield).
+    # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.planning.shield).
     # "distributed": the agents agree on their moves themselves; the simulator applies and audits them.
     shield: str = "none"
     shield_stall_steps: int = DEFAULT_STALL_STEPS
@@ -127,12 +127,11 @@ class SimNode(Node):
         self.case = c.case
         grid, starts, goals = load_instance(c.test_set, self.case, c.map_size, c.num_agents, c.seed, c.density,
                                             c.instance_file)
-        max_steps = c.max_steps or None
+        self.max_steps = c.max_steps or None
         self.instance = (grid, starts, goals)
         if c.instance_path:
             np.savez_compressed(c.instance_path, grid=grid, starts=starts, goals=goals)
-        self.world = MAPFWorld(grid, starts, goals, max_steps=max_steps)
-        self.n = self.world.num_agents
+        self.n = len(starts)
         self.episodes_left = c.episodes
         self.step_deadline = c.step_deadline_s
         self.lost_after = c.lost_after_steps
@@ -144,16 +143,13 @@ class SimNode(Node):
         self.result_path = Path(c.result_path) if c.result_path else None
         self.drops = DropCounter(self.get_logger())
         self.key = swarm_key()
-        self.pose_source = c.pose_source
-        if self.pose_source not in ("grid", "robots"):
-            raise ValueError(f"pose_source must be 'grid' or 'robots', got {self.pose_source!r}")
-        self.robot_deadline = c.robot_deadline_s
+        if c.pose_source not in ("grid", "robots"):
+            raise ValueError(f"pose_source must be 'grid' or 'robots', got {c.pose_source!r}")
         self.shield_config = ShieldConfig(c.shield, c.shield_stall_steps, c.shield_top_priority,
                                           c.shield_rescue_after, c.shield_rescue_steps)
         self.distributed = c.shield == "distributed"
-        self.shield = self._central_shield()
-        self.robot_cells: dict[int, tuple[int, int]] = {}
-        self.driving_since: float | None = None
+        self.central_shield = c.shield not in ("none", "distributed")  # this node shields the agents' actions
+        self.episode = Episode(grid, starts, goals, self.max_steps, self.shield_config)
 
         self.map_pub = self.create_publisher(OccupancyGrid, MAP_TOPIC, LATCHED_QOS)
         self.status_pub = self.create_publisher(EpisodeStatus, STATUS_TOPIC, LATCHED_QOS)
@@ -161,10 +157,8 @@ class SimNode(Node):
         self.goals_pub = self.create_publisher(PoseArray, GOALS_TOPIC, LATCHED_QOS)
         self.obs_pubs = [self.create_publisher(Observation, observation_topic(i), LATCHED_QOS) for i in range(self.n)]
         self.commanded_pub = self.create_publisher(PoseArray, COMMANDED_TOPIC, LATCHED_QOS)
-        if self.pose_source == "robots":
-            for i in range(self.n):
-                self.create_subscription(PoseStamped, robot_pose_topic(i), lambda m, i=i: self.on_robot_pose(i, m),
-                                         EVENT_QOS)
+        self.robots = (RobotPoses(self, self.n, grid.shape, c.resolution, self.origin, c.robot_deadline_s,
+                                  self.drops, self.on_robots_arrived) if c.pose_source == "robots" else None)
         self.ready: set[int] = set()
         for i in range(self.n):
             self.create_subscription(Bool, ready_topic(i), lambda m, i=i: m.data and self.ready.add(i), LATCHED_QOS)
@@ -188,18 +182,13 @@ class SimNode(Node):
         self.deadline_timer = self.create_timer(self.step_deadline, self.on_deadline)
         self.deadline_timer.cancel()
         self.start_timer = self.create_timer(0.1, self.try_start)
-        self.arrival_timer = self.create_timer(0.1, self.check_arrivals)
-        self.arrival_timer.cancel()
         self._status(EpisodeStatus.STARTING)
         self.get_logger().info(f"{self.n} agents on {grid.shape[0]}x{grid.shape[1]}, case {self.case}; "
                                "waiting for the agents")
 
-    def _central_shield(self) -> CSPIBTShield | None:
-        """The shield this node runs itself: the central one, or none (no shield, or the agents' own)."""
-        if self.distributed:
-            return None
-        grid, _, goals = self.instance
-        return self.shield_config.make(grid, goals, self.world.goal_distances)
+    @property
+    def world(self) -> MAPFWorld:
+        return self.episode.world
 
     # --- start-up: wait until every agent (and its peers) are matched -------------------------------
     def unmatched(self) -> dict[str, list[int]]:
@@ -210,8 +199,8 @@ class SimNode(Node):
             # Each agent reports ready once its own writers see their readers (peers and monitor).
             "not_ready": [i for i in range(self.n) if self.wait_for_peers and i not in self.ready],
         }
-        if self.pose_source == "robots":
-            report["robot_pose"] = [i for i in range(self.n) if i not in self.robot_cells]
+        if self.robots is not None:
+            report["robot_pose"] = self.robots.missing()
         return report
 
     def peers_matched(self) -> bool:
@@ -243,10 +232,9 @@ class SimNode(Node):
 
     def start_episode(self, start_wait_s: float = 0.0) -> None:
         grid, starts, goals = self.instance
-        self.world = MAPFWorld(grid, starts, goals, max_steps=self.world.max_steps)
-        self.shield = self._central_shield()  # fresh priorities
-        if self.pose_source == "robots":
-            measured = np.array([self.robot_cells[i] for i in range(self.n)], dtype=np.int64)
+        self.episode = Episode(grid, starts, goals, self.max_steps, self.shield_config)  # fresh shield priorities
+        if self.robots is not None:
+            measured = self.robots.measured(starts)
             if not np.array_equal(measured, starts):
                 self.get_logger().warning("robots are not on the instance's start cells; starting from where they are")
                 self.world.set_positions(measured)
@@ -259,7 +247,6 @@ class SimNode(Node):
 
     # --- the step loop --------------------------------------------------------------------------------
     def publish_step(self) -> None:
-        self.arrival_timer.cancel()
         w = self.world
         obs, _ = w.observe()
         neighbours = fov_neighbours(w.positions)
@@ -298,7 +285,7 @@ class SimNode(Node):
         if not 0 <= msg.action < NUM_ACTIONS:
             self.drops.drop("action-out-of-range", f"agent {agent} action {msg.action}")
             return
-        if self.shield is not None and (len(msg.q_values) != NUM_ACTIONS
+        if self.central_shield and (len(msg.q_values) != NUM_ACTIONS
                                         or not np.isfinite(np.asarray(msg.q_values, dtype=np.float32)).all()):
             self.drops.drop("action-bad-q", f"agent {agent}: {len(msg.q_values)} Q values or non-finite ones")
             return
@@ -343,7 +330,7 @@ class SimNode(Node):
                 continue
             self.missed_in_a_row[i] = 0
             actions[i] = msg.action
-            if self.shield is not None:
+            if self.central_shield:
                 q[i] = msg.q_values  # checked on arrival: 5 finite values
             requests += [(i, int(j)) for j in msg.requested_ids]
             rec.agent_timeouts += len(msg.timed_out_ids)
@@ -352,81 +339,44 @@ class SimNode(Node):
                 rec.shield_messages += msg.shield_messages
                 rec.shield_bytes += msg.shield_bytes
                 rounds = max(rounds, msg.shield_rounds)
-        requests.sort()
-        positions_before = w.positions.copy()
-        proposed = None
-        if self.shield is not None:  # agents without an action stay and cannot be pushed: obstacles to others
-            pinned = np.isin(np.arange(self.n), missing)
-            proposed, actions = actions, self.shield(positions_before, q, actions, pinned=pinned)
         if self.distributed:
-            proposed = agreed
             rec.shield_rounds.append(rounds)
-        result = w.step(actions)
-        if self.distributed and result.collided.any():
-            self._audit(positions_before, actions, result.collided)
-        self.trace.write(self.case, w.t - 1, positions_before, actions, result.rewards, requests, proposed)
+        # Agents without an action stay and cannot be pushed: obstacles to the others.
+        conflicts = self.episode.conflicts.count
+        step = self.episode.step(actions, q if self.central_shield else None, requests,
+                                 pinned=np.isin(np.arange(self.n), missing),
+                                 proposed=agreed if self.distributed else None)
+        if self.episode.conflicts.count > conflicts:
+            entry = self.episode.conflicts.log[-1] if self.episode.conflicts.log else {"step": step.t}
+            self.get_logger().error(f"step {step.t}: agreed moves of agents {entry.get('agents')} conflict "
+                                    f"(cells {entry.get('cells')}); they stay")
+        rec.conflicts, rec.conflict_log = self.episode.conflicts.count, self.episode.conflicts.log
+        self.trace.write(self.case, *step.trace_step)
         rec.steps = w.t
-        rec.requests += len(requests)
+        rec.requests += len(step.requests)
         rec.missing_actions += len(missing)
         rec.step_time_ms.append(round(elapsed_ms, 3))
-        done = result.done or w.t >= w.max_steps
-        state = (EpisodeStatus.SUCCEEDED if result.done else EpisodeStatus.TIMED_OUT) if done else EpisodeStatus.RUNNING
-        self._status(state, rewards=result.rewards, missing=missing, requests=len(requests))
-        if done:
-            rec.success = bool(result.done)
+        state = (EpisodeStatus.SUCCEEDED if step.done else EpisodeStatus.TIMED_OUT) if self.episode.over \
+            else EpisodeStatus.RUNNING
+        self._status(state, rewards=step.rewards, missing=missing, requests=len(step.requests))
+        if self.episode.over:
+            rec.success = bool(step.done)
             self.end_episode()
-        elif self.pose_source == "robots":
+        elif self.robots is not None:
             # The conflict-resolved cells are the robots' commands; the next step waits for them to arrive.
             self.commanded_pub.publish(self._pose_array(w.positions))
-            self.driving_since = time.monotonic()
-            self.check_arrivals()
+            self.robots.drive(w.positions)
         else:
             self.publish_step()
 
-    def _audit(self, before: np.ndarray, actions: np.ndarray, collided: np.ndarray) -> None:
-        """The agents agreed on moves that conflict: the world's rule kept them in place; count and log it."""
-        rec = self.record
-        assert rec is not None
-        agents = np.flatnonzero(collided).tolist()
-        rec.conflicts += len(agents)
-        cells = (before + ACTIONS[actions])[agents].tolist()
-        if len(rec.conflict_log) < 100:
-            rec.conflict_log.append({"step": self.world.t - 1, "agents": agents, "cells": cells})
-        self.get_logger().error(f"step {self.world.t - 1}: agreed moves of agents {agents} conflict (cells {cells}); "
-                                "they stay")
-
-    # --- real-robot pose source ------------------------------------------------------------------------
-    def on_robot_pose(self, agent: int, msg: PoseStamped) -> None:
-        cell = point_to_cell(msg.pose.position.x, msg.pose.position.y, self.resolution, self.origin)
-        rows, cols = self.world.grid.shape
-        if not (0 <= cell[0] < rows and 0 <= cell[1] < cols):
-            self.drops.drop("pose-off-map", f"agent {agent} at ({msg.pose.position.x:.2f}, {msg.pose.position.y:.2f})")
-            return
-        self.robot_cells[agent] = cell
-        if self.driving_since is not None:
-            self.check_arrivals()
-
-    def check_arrivals(self) -> None:
-        """Advance once every robot stands in its commanded cell, or when the robot deadline passes."""
-        if self.driving_since is None:
-            self.arrival_timer.cancel()
-            return
-        w = self.world
-        commanded = [tuple(map(int, c)) for c in w.positions]
-        late = [i for i in range(self.n) if self.robot_cells.get(i) != commanded[i]]
-        if late and time.monotonic() - self.driving_since < self.robot_deadline:
-            if self.arrival_timer.is_canceled():
-                self.arrival_timer.reset()  # re-check at the deadline even if no pose arrives
-            return
+    def on_robots_arrived(self, measured: np.ndarray, late: list[int]) -> None:
         if late:
-            measured = np.array([self.robot_cells.get(i, commanded[i]) for i in range(self.n)], dtype=np.int64)
             try:
-                w.set_positions(measured)  # the world follows the robots, not the plan
+                self.world.set_positions(measured)  # the world follows the robots, not the plan
             except ValueError as err:
                 self.get_logger().warning(f"robots {late} off their cells and the measured cells are invalid "
                                           f"({err}); keeping the commanded cells")
-            self.get_logger().warning(f"step {w.t}: robots {late} did not reach their cells in time")
-        self.driving_since = None
+            self.get_logger().warning(f"step {self.world.t}: robots {late} did not reach their cells in time")
         self.publish_step()
 
     def write_record(self) -> None:

@@ -35,9 +35,9 @@ from pathlib import Path
 
 import yaml
 
-from dcc_core.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
-from dcc_core.protocol import COMM_MODES
-from dcc_core.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
+from dcc_core.planning.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
+from dcc_core.planning.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
+from dcc_core.policy.protocol import COMM_MODES
 from dcc_ros.auth import SWARM_KEY_ENV
 from dcc_ros.params import AGENTS, FAKE_ROBOTS, MONITOR, SIM, load_defaults
 from dcc_ros.progress import PROGRESS_MODES, EpisodeProgress

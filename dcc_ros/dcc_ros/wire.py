@@ -108,7 +108,7 @@ def encode_action(head: bytes, key: bytes | None, episode_id: int, step: int, ag
 
 def encode_shield(head: bytes, key: bytes | None, episode_id: int, step: int, sender_id: int, receiver_id: int,
                   kind: int, rnd: int, data: bytes) -> bytes:
-    """A dcc_msgs/ShieldMessage; `data` from `dcc_core.distributed_shield.encode_payload`."""
+    """A dcc_msgs/ShieldMessage; `data` from `dcc_core.planning.distributed_shield.encode_payload`."""
     fields = _SHIELD.pack(episode_id, step, sender_id, receiver_id, kind, rnd)
     return b"".join((head, fields, b"\x00\x00", _seq(data), sign_fields(key, b"S" + fields + data)))
 

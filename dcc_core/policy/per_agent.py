@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from dcc_core.grid import FOV_RADIUS, FOV_SIZE, OBS_SHAPE
-from dcc_core.model import COMM_MODES, DCCNet, offset_index
+from dcc_core.policy.model import COMM_MODES, DCCNet, offset_index
+from dcc_core.world.grid import FOV_RADIUS, FOV_SIZE, OBS_SHAPE
 
 
 class Affine(NamedTuple):
@@ -75,7 +75,7 @@ class KernelWeights(NamedTuple):
 
 
 class DCCPolicy(DCCNet):
-    """DCCNet plus the per-agent form; scripted into the policy file (``dcc_core.policy_file``, which adds
+    """DCCNet plus the per-agent form; scripted into the policy file (``dcc_core.policy.file``, which adds
     the format ``version`` attribute). Same state_dict keys as DCCNet."""
 
     # TorchScript infers a NamedTuple attribute as a bare tuple; the annotation keeps its field names.

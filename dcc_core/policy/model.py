@@ -7,7 +7,7 @@ round (receivers attend over their requesters) and a reply round (requesters att
 requested) update ``e``; the dueling Q head on the result gives the action, and the result is the next
 hidden state.
 
-Everything here is TorchScript-compatible: ``dcc_core.per_agent.DCCPolicy`` subclasses :class:`DCCNet`
+Everything here is TorchScript-compatible: ``dcc_core.policy.per_agent.DCCPolicy`` subclasses :class:`DCCNet`
 so that the batched step travels in the same policy file as the per-agent form.
 """
 
@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dcc_core.grid import FOV_RADIUS, FOV_SIZE, NUM_ACTIONS, OBS_CHANNELS
-from dcc_core.protocol import COMM_MODES, HIDDEN_SIZE, RR_NUM_NEIGHBOURS
+from dcc_core.policy.protocol import COMM_MODES, HIDDEN_SIZE, RR_NUM_NEIGHBOURS
+from dcc_core.world.grid import FOV_RADIUS, FOV_SIZE, NUM_ACTIONS, OBS_CHANNELS
 
 NUM_HEADS = 4
 HEAD_DIM = 32

@@ -2,7 +2,7 @@
 
 Without a shield the world resolves a conflict the naive way: colliding movers stay where they are, so a
 policy that keeps proposing the same blocked move freezes. CS-PIBT replaces that rule: each step, PIBT
-(``dcc_core.expert.PIBT``, the expert's own) runs with every agent's candidate cells ordered by its Q
+(``dcc_core.planning.expert.PIBT``, the expert's own) runs with every agent's candidate cells ordered by its Q
 values, best first, and PIBT's priorities (+1 per step off the goal, back to a fraction on it). The joint
 move it returns has no vertex and no swap conflict, agents in the way are pushed aside, and an agent keeps
 its top choice wherever that does not conflict with the others' moves.
@@ -37,14 +37,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcc_core.distributed_shield import (
+from dcc_core.planning.distributed_shield import (
     DEFAULT_COMMIT_DEPTH,
     DEFAULT_FLOOD_ROUNDS,
     DEFAULT_RESCUE_AFTER,
     DEFAULT_RESCUE_STEPS,
     DEFAULT_STALL_STEPS,
 )
-from dcc_core.expert import (
+from dcc_core.planning.expert import (
     PIBT,
     FlatInstance,
     SolverConfig,
@@ -55,7 +55,7 @@ from dcc_core.expert import (
     priority_order,
     solve,
 )
-from dcc_core.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
+from dcc_core.world.grid import ACTIONS, NUM_ACTIONS, STAY, distance_maps
 
 __all__ = [
     "DEFAULT_RESCUE_AFTER",
@@ -341,7 +341,7 @@ class ShieldConfig:
     rescue_after: int = DEFAULT_RESCUE_AFTER  # 0: no rescue
     rescue_steps: int = DEFAULT_RESCUE_STEPS
     rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS
-    # "distributed" (dcc_core.distributed_shield): announce rounds and the longest commit chain.
+    # "distributed" (dcc_core.planning.distributed_shield): announce rounds and the longest commit chain.
     flood_rounds: int = DEFAULT_FLOOD_ROUNDS
     commit_depth: int = DEFAULT_COMMIT_DEPTH
     message_loss: float = 0.0  # in-process only: the share of shield messages dropped at random (seeded)
@@ -364,11 +364,11 @@ class ShieldConfig:
 
     def make(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None) -> CSPIBTShield | None:
         """The shield for one episode (central: ``CSPIBTShield``; "distributed": the in-process round simulator of
-        ``dcc_core.distributed_shield``); None for "none"."""
+        ``dcc_core.planning.distributed_shield``); None for "none"."""
         if self.name == "none":
             return None
         if self.name == "distributed":
-            from dcc_core.distributed_shield import DistributedShield
+            from dcc_core.planning.distributed_shield import DistributedShield
 
             return DistributedShield(goals, self.stall_steps, self.flood_rounds, self.commit_depth,
                                      message_loss=self.message_loss, rescue_after=self.rescue_after,

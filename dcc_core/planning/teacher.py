@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dcc_core.expert import (
+from dcc_core.planning.expert import (
     PIBT,
     initial_priorities,
     labeling_instance,

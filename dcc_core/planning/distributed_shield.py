@@ -1,6 +1,6 @@
 """The distributed shield: agents agree on a conflict-free joint move among themselves, over messages.
 
-After ``decide`` each agent has its Q values. The central shield (``dcc_core.shield``) turns all of them into
+After ``decide`` each agent has its Q values. The central shield (``dcc_core.planning.shield``) turns all of them into
 one joint move in one place; here every agent does its own part, talking only to the agents that could claim
 the same cells this step: those within Manhattan distance 2 (all inside each other's field of view).
 
@@ -48,7 +48,7 @@ from enum import IntEnum
 import numpy as np
 from scipy import ndimage
 
-from dcc_core.grid import ACTIONS, FOV_RADIUS, NUM_ACTIONS, STAY
+from dcc_core.world.grid import ACTIONS, FOV_RADIUS, NUM_ACTIONS, STAY
 
 __all__ = [
     "DEFAULT_COMMIT_DEPTH",
@@ -77,7 +77,7 @@ __all__ = [
 Cell = tuple[int, int]
 DEFAULT_FLOOD_ROUNDS = 2
 DEFAULT_COMMIT_DEPTH = 16
-# Shared with the central shield (dcc_core.shield); chosen on the validation sets (data/validation), see
+# Shared with the central shield (dcc_core.planning.shield); chosen on the validation sets (data/validation), see
 # docs/shield.md and docs/experiments.md.
 DEFAULT_STALL_STEPS = 8
 DEFAULT_RESCUE_AFTER = 24
@@ -146,9 +146,9 @@ def local_cs_pibt(views: Mapping[int, ShieldView], fixed: Iterable[tuple[int, Ce
     """CS-PIBT over ``views``: each agent's next cell, no vertex and no swap conflict.
 
     ``fixed``: agents that stay where they are and cannot be pushed (agents seen but not known, pinned ones).
-    PIBT's push exactly as ``dcc_core.expert.PIBT.step`` runs it with given preferences (priority order,
+    PIBT's push exactly as ``dcc_core.planning.expert.PIBT.step`` runs it with given preferences (priority order,
     ties to the lower id), then each agent's top choice wherever the others' moves leave it free, as
-    ``dcc_core.shield`` does; so over a whole connected part of the conflict graph this equals ``cs_pibt``.
+    ``dcc_core.planning.shield`` does; so over a whole connected part of the conflict graph this equals ``cs_pibt``.
     """
     occ_now: dict[Cell, int] = {v.cell: i for i, v in views.items()}
     occ_next: dict[Cell, int] = {}
@@ -181,7 +181,7 @@ def local_cs_pibt(views: Mapping[int, ShieldView], fixed: Iterable[tuple[int, Ce
     for i in order:
         if i not in nxt:
             push(i)
-    # Keep top choices (see dcc_core.shield._keep_top_choices), repeated until nothing changes.
+    # Keep top choices (see dcc_core.planning.shield._keep_top_choices), repeated until nothing changes.
     owner = {u: i for i, u in nxt.items()}
     changed = True
     while changed:
@@ -356,7 +356,7 @@ def rescue_plan(leader: ShieldView, known: Mapping[int, ShieldView], fov_cells: 
     goal if that lies in the window, else for the window cell nearest it (the leader by its own distance, the
     others by Manhattan distance). Returns (the agents planned for, each one's next ``steps`` cells; no paths when
     no plan was found)."""
-    from dcc_core.expert import SolverConfig, solve  # the planner only where a rescue runs
+    from dcc_core.planning.expert import SolverConfig, solve  # the planner only where a rescue runs
 
     r, (cx, cy) = FOV_RADIUS, leader.cell
     size = 2 * r + 1

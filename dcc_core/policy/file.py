@@ -1,6 +1,6 @@
 """The DCC policy file: writing it, checking it, loading it.
 
-The file is ``torch.jit.script`` of :class:`dcc_core.per_agent.DCCPolicy` (the network, the per-agent
+The file is ``torch.jit.script`` of :class:`dcc_core.policy.per_agent.DCCPolicy` (the network, the per-agent
 ``propose`` / ``answer`` / ``decide`` and the batched ``step_batched``), so a robot needs only torch and
 the file. ``dcc_policy.json`` inside the archive records format, version, comm mode, observation shape
 and hidden size; the scripted module carries the same values as attributes, and loading checks that
@@ -20,10 +20,10 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
-from dcc_core.grid import OBS_SHAPE
-from dcc_core.model import COMM_MODES, HIDDEN_SIZE, DCCNet
-from dcc_core.per_agent import DCCPolicy, check_comm_mode
-from dcc_core.weight_sharing import share_weights
+from dcc_core.policy.model import COMM_MODES, HIDDEN_SIZE, DCCNet
+from dcc_core.policy.per_agent import DCCPolicy, check_comm_mode
+from dcc_core.policy.weight_sharing import share_weights
+from dcc_core.world.grid import OBS_SHAPE
 
 POLICY_FORMAT = "dcc-policy"
 POLICY_FORMAT_VERSION = 1
@@ -115,7 +115,7 @@ class Policy:
 
     def share_weights(self, directory: str | Path) -> Path:
         """Back the weights by one memory-mapped file in ``directory``, shared by every process that
-        loads this policy (see :func:`dcc_core.weight_sharing.share_weights`)."""
+        loads this policy (see :func:`dcc_core.policy.weight_sharing.share_weights`)."""
         return share_weights(self.module, directory)
 
     def __repr__(self) -> str:

@@ -1,7 +1,7 @@
 """The per-step trace format shared by `dcc-eval --trace` and the ROS swarm's `trace.jsonl`.
 
 One JSON line per step and case: positions before the step, the actions applied, the rewards, and the
-sorted (requester, receiver) pairs of the step; under a shield (``dcc_core.shield``) also ``proposed``, the
+sorted (requester, receiver) pairs of the step; under a shield (``dcc_core.planning.shield``) also ``proposed``, the
 agents' own actions, which the shield turned into the applied ones. The two producers are compared line by line.
 """
 
@@ -13,6 +13,9 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
+
+# One step as the producers hand it over: (step, positions before, actions applied, rewards, requests, proposed).
+TraceStep = tuple[int, np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int]], np.ndarray | None]
 
 
 def trace_record(case: int, step: int, positions: np.ndarray, actions: np.ndarray, rewards: np.ndarray,

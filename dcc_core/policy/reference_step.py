@@ -2,7 +2,7 @@
 
 This is the exact baseline a ROS swarm (one process per agent) is compared with: each agent's calls
 get the inputs its node would get, neighbours and senders in ascending id, so with
-:func:`dcc_core.per_agent.configure_determinism` in every process the outputs are bit-identical.
+:func:`dcc_core.policy.per_agent.configure_determinism` in every process the outputs are bit-identical.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from dcc_core.per_agent import DCCPolicy
-from dcc_core.policy_file import Policy
+from dcc_core.policy.file import Policy
+from dcc_core.policy.per_agent import DCCPolicy
 
 
 def per_agent_step(policy: Policy | DCCPolicy | torch.jit.ScriptModule, obs: Tensor, last_act: Tensor,

@@ -4,13 +4,13 @@ Files are named ``{m}length_{n}agents_{d}density.pth``; a ``.gz`` suffix means t
 gzip-compressed (how this repository stores its own sets). ``load`` reads both, validates every case and
 returns int64 arrays; unpickling only admits numpy arrays, so a file cannot run code. A map may hold any
 integer, bool or real dtype whose values are exactly 0 and 1 (in the authors' files 199 of the 200 maps
-of a set are float32), and may be rectangular (scenarios converted by ``dcc_core.maps``). Starts must be
+of a set are float32), and may be rectangular (scenarios converted by ``dcc_core.data.maps``). Starts must be
 distinct and goals distinct; a goal on another agent's start is allowed, as in the world and in MovingAI
 scenarios (the project's generator never draws one).
 
-    python -m dcc_core.testsets generate --map-size 40 --agents 4 8 --density 0.3 --cases 200 \\
+    python -m dcc_core.data.testsets generate --map-size 40 --agents 4 8 --density 0.3 --cases 200 \\
         --seed 40 --out data/testsets --gzip
-    python -m dcc_core.testsets check data/testsets/*.pth*
+    python -m dcc_core.data.testsets check data/testsets/*.pth*
 """
 
 from __future__ import annotations
@@ -21,16 +21,13 @@ import io
 import pickle
 import re
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
-from dcc_core.expert import solve
-from dcc_core.instances import random_instance
-from dcc_core.world import binary_grid, default_max_steps, instance_problem
+from dcc_core.data.instances import random_instance
+from dcc_core.world.mapf import binary_grid, instance_problem
 
 Case = tuple[np.ndarray, np.ndarray, np.ndarray]
 GZIP_MAGIC = b"\x1f\x8b"
@@ -149,32 +146,6 @@ def generate(map_size: int, num_agents: int, density: float, num_cases: int, see
     return [random_instance(rng, map_size, num_agents, density) for _ in range(num_cases)]
 
 
-def unsolvable_cases(cases: Sequence[Case], max_cells: int = 60, time_limit_s: float = 20.0) -> list[int]:
-    """Indices of cases that no policy can solve within the episode limit, found where proof is cheap.
-
-    The generation rule (start and goal in one connected component) admits instances such as two agents in
-    a dead-end corridor that must pass each other. For each free component of at most ``max_cells`` cells
-    holding two or more agents, LaCAM (complete) searches that component's agents alone; ending without a
-    plan before its time limit proves the case unsolvable. Larger components are not searched (not proved
-    either way), so this is a lower bound on the unsolvable cases.
-    """
-    found = []
-    for index, (grid, starts, goals) in enumerate(cases):
-        labels, _ = ndimage.label(grid == 0)
-        group = labels[starts[:, 0], starts[:, 1]]
-        sizes = np.bincount(labels.ravel())
-        for label in np.unique(group):
-            members = np.flatnonzero(group == label)
-            if len(members) < 2 or sizes[label] > max_cells:
-                continue
-            started = time.perf_counter()
-            plan = solve(grid, starts[members], goals[members], default_max_steps(*grid.shape), time_limit_s)
-            if plan is None and time.perf_counter() - started < time_limit_s:
-                found.append(index)
-                break
-    return found
-
-
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -183,7 +154,7 @@ def _positive(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dcc_core.testsets", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m dcc_core.data.testsets", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     gen = commands.add_parser("generate", help="write test sets in the published format")
     gen.add_argument("--map-size", type=_positive, required=True)
@@ -194,9 +165,10 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--out", type=Path, required=True)
     gen.add_argument("--gzip", action="store_true", help="write .pth.gz (gzip-compressed pickle)")
     check = commands.add_parser("check", help="validate test-set files and print what they hold, with the "
-                                "cases proved unsolvable (unsolvable_cases)")
+                                "cases proved unsolvable (dcc_core.planning.expert.unsolvable_cases)")
     check.add_argument("files", type=Path, nargs="+")
     args = parser.parse_args(argv)
+    from dcc_core.planning.expert import unsolvable_cases  # the tool uses the planner; reading a set does not
     try:
         if args.command == "generate":
             for num_agents in args.agents:

@@ -18,9 +18,9 @@ cell_size)), exactly as the simulator's ``nav_msgs/OccupancyGrid`` says. Pixels 
 
 Every refusal is one ``ValueError`` line naming the file, the line or agent, and the offending value.
 
-    python -m dcc_core.maps convert --map random-32-32-20.map --scen random-32-32-20-random-*.scen \\
+    python -m dcc_core.data.maps convert --map random-32-32-20.map --scen random-32-32-20-random-*.scen \\
         --agents 16 --out out/random-32-32-20_16agents.pth      # one case per scenario: its first 16 agents
-    python -m dcc_core.maps convert --test-set data/testsets/40length_8agents_0.3density.pth.gz --out out/movingai
+    python -m dcc_core.data.maps convert --test-set data/testsets/40length_8agents_0.3density.pth.gz --out out/movingai
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dcc_core.world import instance_problem
+from dcc_core.world.mapf import instance_problem
 
 Case = tuple[np.ndarray, np.ndarray, np.ndarray]
 FREE_CHARS = frozenset(".GS")
@@ -151,7 +151,7 @@ def read_scenario(path: str | Path) -> Scenario:
 
 def format_scenario(map_name: str, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray) -> str:
     """``version 1`` rows; the optimal length is the 4-connected shortest path, the bucket its quarter."""
-    from dcc_core.grid import distance_maps
+    from dcc_core.world.grid import distance_maps
 
     dist = distance_maps(grid, goals)
     height, width = grid.shape
@@ -356,7 +356,7 @@ def read_poses(path: str | Path, ros_map: RosMap) -> tuple[np.ndarray, np.ndarra
 
 def random_agents(grid: np.ndarray, num_agents: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Starts and goals drawn as the project's generator draws them (``instances.place_agents``)."""
-    from dcc_core.instances import NoRoomError, place_agents
+    from dcc_core.data.instances import NoRoomError, place_agents
 
     if num_agents < 1:
         raise ValueError(f"--agents must be >= 1, got {num_agents}")
@@ -368,14 +368,14 @@ def random_agents(grid: np.ndarray, num_agents: int, seed: int) -> tuple[np.ndar
 
 # --- converter ----------------------------------------------------------------------------------------
 def scenarios_to_testset(map_path: Path, scen_paths: Sequence[Path], num_agents: int, out: Path) -> Path:
-    from dcc_core import testsets
+    from dcc_core.data import testsets
 
     return testsets.save(out, scenario_cases(map_path, scen_paths, num_agents))
 
 
 def testset_to_scenarios(testset_path: Path, out_dir: Path, cases: int | None = None) -> list[Path]:
     """Each case as ``{stem}_{k}.map`` and ``{stem}_{k}.scen`` in ``out_dir`` (each case has its own map)."""
-    from dcc_core import testsets
+    from dcc_core.data import testsets
 
     loaded = testsets.load(testset_path)[:cases]
     stem = testset_path.name.removesuffix(".gz").removesuffix(".pth")
@@ -391,7 +391,7 @@ def testset_to_scenarios(testset_path: Path, out_dir: Path, cases: int | None = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m dcc_core.maps", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m dcc_core.data.maps", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     convert = commands.add_parser("convert", help="MovingAI map + scenarios -> test set, or test set -> "
                                   "MovingAI maps and scenarios")
@@ -404,9 +404,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     to_testset = args.map is not None or args.scen is not None
     if to_testset == (args.test_set is not None):
-        parser.exit(2, "python -m dcc_core.maps: error: give either --map, --scen and --agents, or --test-set\n")
+        parser.exit(2, "python -m dcc_core.data.maps: error: give either --map, --scen and --agents, or --test-set\n")
     if to_testset and (args.map is None or not args.scen or args.agents is None):
-        parser.exit(2, "python -m dcc_core.maps: error: --map, --scen and --agents go together\n")
+        parser.exit(2, "python -m dcc_core.data.maps: error: --map, --scen and --agents go together\n")
     try:
         if to_testset:
             written = scenarios_to_testset(args.map, args.scen, args.agents, args.out)

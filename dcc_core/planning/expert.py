@@ -16,7 +16,7 @@ agent into the cell it vacates and rotations of three or more agents are legal.
   ``PIBTLabeler`` is the same step with PIBT's history, for labeling along a whole rollout.
 
 Internally a cell is a flat index ``x * width + y``; a configuration is a list of flat cells, one per agent.
-The building blocks are public for the planners built on them (``dcc_core.shield``, ``dcc_core.teacher``):
+The building blocks are public for the planners built on them (``shield``, ``teacher`` beside it):
 ``checked_instance``, ``FlatInstance`` (and its cached ``labeling_instance``), the ``PIBT`` step, and PIBT's
 priorities (``initial_priorities``, ``next_priorities``, ``priority_order``).
 """
@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from dcc_core.grid import ACTIONS, STAY, distance_maps
-from dcc_core.world import instance_problem
+from dcc_core.world.grid import ACTIONS, STAY, distance_maps
+from dcc_core.world.mapf import default_max_steps, instance_problem
 
 __all__ = [
     "PIBT",
@@ -471,7 +471,7 @@ def expert_actions(
     seed: int | None = None,
 ) -> np.ndarray:
     """One PIBT step (with the swap technique) from any configuration: int64 actions (n,) in
-    ``dcc_core.grid.ACTIONS`` order. This is the stateless DAgger labeler; ``PIBTLabeler`` is the same
+    ``dcc_core.world.grid.ACTIONS`` order. This is the stateless DAgger labeler; ``PIBTLabeler`` is the same
     step with PIBT's history, which labels far better along a whole rollout.
 
     Priorities without history (``priorities=None``): ``dist(position, goal) / number of free cells``,
@@ -550,3 +550,30 @@ def plan_actions(plan: np.ndarray) -> np.ndarray:
         t, i = np.argwhere(~match.any(axis=-1))[0]
         raise ValueError(f"plan moves agent {i} by {delta[t, i].tolist()} at step {t}: not one action")
     return match.argmax(axis=-1).astype(np.int64)
+
+
+def unsolvable_cases(cases: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], max_cells: int = 60,
+                     time_limit_s: float = 20.0) -> list[int]:
+    """Indices of cases that no policy can solve within the episode limit, found where proof is cheap.
+
+    The generation rule (start and goal in one connected component) admits instances such as two agents in
+    a dead-end corridor that must pass each other. For each free component of at most ``max_cells`` cells
+    holding two or more agents, LaCAM (complete) searches that component's agents alone; ending without a
+    plan before its time limit proves the case unsolvable. Larger components are not searched (not proved
+    either way), so this is a lower bound on the unsolvable cases.
+    """
+    found = []
+    for index, (grid, starts, goals) in enumerate(cases):
+        labels, _ = ndimage.label(grid == 0)
+        group = labels[starts[:, 0], starts[:, 1]]
+        sizes = np.bincount(labels.ravel())
+        for label in np.unique(group):
+            members = np.flatnonzero(group == label)
+            if len(members) < 2 or sizes[label] > max_cells:
+                continue
+            started = time.perf_counter()
+            plan = solve(grid, starts[members], goals[members], default_max_steps(*grid.shape), time_limit_s)
+            if plan is None and time.perf_counter() - started < time_limit_s:
+                found.append(index)
+                break
+    return found

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy import ndimage
 
-from dcc_core.grid import (
+from dcc_core.world.grid import (
     ACTIONS,
     FOV_RADIUS,
     FOV_SIZE,

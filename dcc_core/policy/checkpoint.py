@@ -1,7 +1,7 @@
 """Import a checkpoint in the authors' format into a DCC policy file.
 
 The authors publish ``128000.pth``: a plain ``state_dict`` whose keys and shapes are exactly those of
-:class:`dcc_core.model.DCCNet`. ``dcc-import-checkpoint SRC.pth DST.pt [--comm-mode dcc]`` checks it key
+:class:`dcc_core.policy.model.DCCNet`. ``dcc-import-checkpoint SRC.pth DST.pt [--comm-mode dcc]`` checks it key
 by key and writes the TorchScript policy file that evaluation and the ROS agents load;
 :func:`load_any_policy` does the same conversion in memory.
 """
@@ -19,9 +19,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from dcc_core.model import COMM_MODES, DCCNet, count_parameters
-from dcc_core.per_agent import check_comm_mode
-from dcc_core.policy_file import Policy, export_policy, is_torchscript_archive, load_policy, script_policy
+from dcc_core.policy.file import Policy, export_policy, is_torchscript_archive, load_policy, script_policy
+from dcc_core.policy.model import COMM_MODES, DCCNet, count_parameters
+from dcc_core.policy.per_agent import check_comm_mode
 
 MAX_NAMED_KEYS = 12  # keep the one-line refusal readable for a completely foreign file
 
