@@ -16,7 +16,7 @@ dcc_sim:
     episodes: 1
     step_deadline_s: 10.0
     lost_after_steps: 2
-    start_timeout_s: 180.0  # dozens of agent processes take minutes to match
+    start_timeout_s: 180.0  # forked agents match in seconds (64: about 14 s); 128 on 80x80 about a minute
     wait_for_peers: true
     resolution: 1.0       # metres per cell of the OccupancyGrid
     origin_x: 0.0         # metres: the map frame's point at cell (0, 0)'s corner

@@ -98,7 +98,7 @@ class SimConfig:
     episodes: int = 1
     step_deadline_s: float = 10.0
     lost_after_steps: int = 2
-    start_timeout_s: float = 180.0  # dozens of agent processes take minutes to match
+    start_timeout_s: float = 180.0  # forked agents match in seconds (64: about 14 s)
     wait_for_peers: bool = True
     resolution: float = 1.0
     origin_x: float = 0.0  # metres: the map frame's point at cell (0, 0)'s corner
