@@ -28,7 +28,8 @@ from dcc_ros.params import (
 )
 from dcc_ros.runtime import EXECUTORS
 from dcc_ros.sim_node import SimConfig
-from dcc_ros.swarm import build_parser, write_params
+from dcc_ros.swarm.cli import build_parser
+from dcc_ros.swarm.plan import write_params
 
 from .conftest import BIN
 

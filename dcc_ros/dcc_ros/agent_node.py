@@ -16,6 +16,7 @@ Several agents can share one process (`agent_ids` parameter): one policy file, o
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -51,6 +52,7 @@ from dcc_core.policy.protocol import COMM_MODES
 from dcc_core.world.grid import NUM_ACTIONS
 
 from . import wire
+from .agent_ids import parse_agent_ids
 from .auth import swarm_key
 from .codec import MESSAGE_SIZE, AgentObservation
 from .drops import DropCounter
@@ -699,26 +701,32 @@ def warm_up(policy, comm_mode: str, rounds: int = 3) -> None:  # noqa: ANN001
             policy.decide(e1, msgs, offsets)
 
 
-def parse_ids(text: str) -> list[int]:
-    """'3' -> [3]; '0,2,5' -> [0, 2, 5]; '4-7' -> [4, 5, 6, 7]."""
-    ids: list[int] = []
-    for part in filter(None, (p.strip() for p in text.split(","))):
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            ids += range(int(lo), int(hi) + 1)
-        else:
-            ids.append(int(part))
-    if not ids:
-        raise ValueError("no agent id given")
-    return ids
+# Policies loaded by `load_agent_policy`, by (real path, shared weights dir). The zygote fills it before it forks:
+# each forked agent process then finds its policy here, loaded and warmed up, in pages shared with the others.
+_loaded_policies: dict[tuple[str, str], object] = {}
+
+
+def load_agent_policy(path: str, shared_weights_dir: str = "", comm_mode: str = ""):  # noqa: ANN201 - a policy
+    """The policy an agent process runs: loaded from `path` (mapping one copy of the weights from
+    `shared_weights_dir` if given) and warmed up in `comm_mode` (empty: the policy's own); once per process,
+    so a process forked after the load (the zygote's) reuses it."""
+    # One thread and deterministic kernels: bit-identical to the in-process per-agent rollout.
+    configure_determinism(1)
+    torch.set_grad_enabled(False)
+    key = (os.path.realpath(path), shared_weights_dir)
+    policy = _loaded_policies.get(key)
+    if policy is None:
+        policy = load_any_policy(path)
+        if shared_weights_dir:
+            policy.share_weights(shared_weights_dir)
+        warm_up(policy, comm_mode or str(policy.comm_mode))
+        _loaded_policies[key] = policy
+    return policy
 
 
 def main(argv: list[str] | None = None) -> int:
     """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`."""
     rclpy.init(args=argv)
-    # One thread and deterministic kernels: bit-identical to the in-process per-agent rollout.
-    configure_determinism(1)
-    torch.set_grad_enabled(False)
     host = rclpy.create_node("dcc_agent_host", start_parameter_services=False, enable_rosout=False)
     # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
     host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
@@ -733,23 +741,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         executor = make_executor(str(g("executor").value))
         raw_ids = g("agent_ids").value
-        ids = parse_ids(",".join(map(str, raw_ids)) if isinstance(raw_ids, list | tuple) else str(raw_ids))
+        ids = parse_agent_ids(",".join(map(str, raw_ids)) if isinstance(raw_ids, list | tuple) else str(raw_ids))
         policy_path = str(g("policy").value)
         if not policy_path:
             raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")
-        # Forked from a warm parent (dcc-swarm --spawn fork): the policy is loaded and warmed up already.
-        zygote = sys.modules.get("dcc_ros.zygote")
-        policy = zygote.preloaded_policy(policy_path, str(g("shared_weights_dir").value)) if zygote else None
         replay = None
         if policy_path.endswith(".jsonl"):  # a recorded trace: the messaging floor, no policy (dcc_ros.floor)
             from .floor import replay_policies
 
             policy = replay = replay_policies(policy_path, ids)
-        elif policy is None:
-            policy = load_any_policy(policy_path)
-            if str(g("shared_weights_dir").value):
-                policy.share_weights(str(g("shared_weights_dir").value))
-            warm_up(policy, str(g("comm_mode").value) or str(policy.comm_mode))
+        else:
+            policy = load_agent_policy(policy_path, str(g("shared_weights_dir").value), str(g("comm_mode").value))
         for i in ids:
             node = AgentNode(i, replay[i] if replay else policy, config)
             nodes.append(node)

@@ -6,25 +6,31 @@ its warmed-up graphs). Forked from one parent that did that work once, every age
 pages copy-on-write and starts in a fraction of a second; its own memory is then mostly its DDS participant.
 
 The zygote is multiprocessing's forkserver with this module preloaded: importing it in the forkserver
-loads the policy named in `ZYGOTE_ENV` (JSON, set by the launcher) and freezes the garbage collector's
-view of it, so that collections in the children do not write to (and so copy) the shared pages. Each
-child then runs `run_agent`: its own log, its own environment, its own name, and `dcc_agent`'s `main`.
+loads the policy named in `ZYGOTE_ENV` (JSON, set by the launcher) through `agent_node.load_agent_policy`,
+which keeps it for the children, and freezes the garbage collector's view of it, so that collections in the
+children do not write to (and so copy) the shared pages. Each child then runs `run_agent`: its own log, its
+own environment, its own name, and `dcc_agent`'s `main`, whose `load_agent_policy` finds the policy loaded.
 The forkserver holds no ROS context and no DDS participant: those are made after the fork, per child.
 """
 
 from __future__ import annotations
 
-import ctypes
 import gc
+import importlib
 import json
 import os
 import signal
 import sys
 
-ZYGOTE_ENV = "DCC_ZYGOTE_POLICY"
-PR_SET_PDEATHSIG, PR_SET_NAME = 1, 15
+from .lifetime import die_with_parent, set_process_name
 
-_preloaded: dict[tuple[str, str], object] = {}
+ZYGOTE_ENV = "DCC_ZYGOTE_POLICY"
+# Every forked child first runs the launcher's main module again (multiprocessing's `prepare`): the `dcc-swarm`
+# script imports the swarm CLI, whose imports cost a child about 0.1 s of CPU unless they are here already.
+LAUNCHER_IMPORTS = ("argparse", "secrets", "yaml", "dcc_core.planning.shield", "dcc_core.planning.distributed_shield",
+                    "dcc_core.policy.protocol", "dcc_ros.params", "dcc_ros.progress", "dcc_ros.runtime",
+                    "dcc_ros.transport")
+
 preload_error: str | None = None
 
 
@@ -34,25 +40,13 @@ def _preload_from_env() -> None:
     spec = os.environ.get(ZYGOTE_ENV)
     if not spec:
         return
-    # Every forked child first runs the launcher's main module again (multiprocessing's `prepare`): `dcc-swarm`'s
-    # script imports `dcc_ros.swarm`, whose imports (the shield, the expert planner, yaml) cost a child 0.12 s
-    # of CPU unless they are here already.
-    import dcc_ros.swarm  # noqa: F401
+    for name in LAUNCHER_IMPORTS:
+        importlib.import_module(name)
     try:
-        import torch  # noqa: F401 - imported here, once, for every child
-
-        from dcc_core.policy import configure_determinism, load_any_policy
-
-        from .agent_node import warm_up
+        from .agent_node import load_agent_policy
 
         cfg = json.loads(spec)
-        configure_determinism(1)
-        torch.set_grad_enabled(False)
-        policy = load_any_policy(cfg["policy"])
-        if cfg.get("shared_weights_dir"):
-            policy.share_weights(cfg["shared_weights_dir"])
-        warm_up(policy, cfg.get("comm_mode") or str(policy.comm_mode))
-        _preloaded[(os.path.realpath(cfg["policy"]), cfg.get("shared_weights_dir", ""))] = policy
+        load_agent_policy(cfg["policy"], cfg.get("shared_weights_dir", ""), cfg.get("comm_mode", ""))
         _load_type_supports()
     except Exception as err:  # noqa: BLE001 - the child loads the policy itself and reports the error
         preload_error = f"{type(err).__name__}: {err}"
@@ -73,11 +67,6 @@ def _load_type_supports() -> None:
         check_for_type_support(msg_type)
 
 
-def preloaded_policy(path: str, shared_weights_dir: str) -> object | None:
-    """The policy the zygote loaded for (path, shared weights dir), or None (then load it as usual)."""
-    return _preloaded.get((os.path.realpath(path), shared_weights_dir))
-
-
 def run_agent(argv: list[str], env: dict[str, str], log_path: str, name: str) -> None:
     """The forked child: log to `log_path`, take `env`, die with the forkserver, then `dcc_agent` main."""
     fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -86,9 +75,8 @@ def run_agent(argv: list[str], env: dict[str, str], log_path: str, name: str) ->
     os.close(fd)
     sys.stdout.reconfigure(line_buffering=True)
     sys.stderr.reconfigure(line_buffering=True)
-    libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)  # the forkserver dies with the launcher; its children follow
-    libc.prctl(PR_SET_NAME, name.encode()[:15])  # `ps -o comm` / psutil name(): which agent this is
+    die_with_parent(signal.SIGTERM)  # the forkserver dies with the launcher; its children follow
+    set_process_name(name)  # `ps -o comm` / psutil name(): which agent this is
     os.setpgrp()
     os.environ.clear()
     os.environ.update(env)  # ROS_DOMAIN_ID, discovery, the swarm key: read by rcl at init, after this

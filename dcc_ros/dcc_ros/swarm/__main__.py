@@ -1,0 +1,5 @@
+import sys
+
+from dcc_ros.swarm.cli import main
+
+sys.exit(main())

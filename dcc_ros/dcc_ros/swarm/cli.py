@@ -1,0 +1,268 @@
+"""`dcc-swarm`: launch the simulator, N agent processes and the monitor; run episodes; summarise.
+
+    dcc-swarm --policy models/dcc_policy.pt --test-set data/testsets/40length_8agents_0.3density.pth.gz \
+              --case 0 --out out/demo
+    dcc-swarm --policy P --map-size 20 --agents 8 --seed 1 --comm-mode rr-n2 --agents-per-process 4 --out D
+    dcc-swarm --policy P --map random-32-32-20.map --scen random-32-32-20-random-1.scen --agents 8 16 --out D
+    dcc-swarm --policy P --map lab.yaml --cell-size 0.5 --poses robots.yaml --pose-source robots --out D
+
+Every child is a plain OS process (the PyPI ROS 2 wheels have no `ros2 launch`; `launch/swarm.launch.py`
+does the same for machines that have it) configured through ROS parameter YAML files written into
+`--out`. The simulator starts the episode only once every agent and its peers are matched. The launcher
+prints one line per step, ends every child on completion or Ctrl-C (children also die with it, through
+PR_SET_PDEATHSIG), and writes `summary.json` beside the simulator's `trace.jsonl` and the monitor's files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import shutil
+import signal
+import sys
+from pathlib import Path
+
+from dcc_core.planning.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
+from dcc_core.planning.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
+from dcc_core.policy.protocol import COMM_MODES
+from dcc_ros.auth import SWARM_KEY_ENV
+from dcc_ros.params import AGENTS, MONITOR, SIM, load_defaults
+from dcc_ros.progress import PROGRESS_MODES
+from dcc_ros.runtime import EXECUTORS
+from dcc_ros.swarm.plan import (
+    DISCOVERY_ENV,
+    SERVER_ABOVE,
+    SERVER_PROFILE,
+    agents_here,
+    discovery_plan,
+    instance_size,
+    transport_profile,
+    write_params,
+)
+from dcc_ros.swarm.summary import read_start_failure, summarize, wait_for_monitor
+from dcc_ros.swarm.supervise import Launcher
+from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, UDP_PROFILE, profile_env
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags; those that set a node parameter default to its value in the defaults file (config/swarm.yaml)."""
+    defaults = load_defaults()
+    sim, monitor, agents = defaults[SIM], defaults[MONITOR], defaults[AGENTS]
+    ap = argparse.ArgumentParser(prog="dcc-swarm", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy", required=True, help="TorchScript policy (.pt) or authors' state_dict (.pth)")
+    ap.add_argument("--test-set", help="test-set file (.pth or .pth.gz)")
+    ap.add_argument("--case", type=int, default=sim["case"], help="case index in --test-set")
+    ap.add_argument("--map-size", type=int, default=sim["map_size"], help="random instance: map side")
+    ap.add_argument("--agents", type=int, nargs="+", default=[sim["num_agents"]],
+                    help="random instance or --map: number of agents (several: one run each, in OUT/<N>agents)")
+    ap.add_argument("--map", help="a MovingAI .map (with --scen: its first N agents; else random agents) or a "
+                    "nav2 map_server YAML (with --cell-size; agents from --poses or random)")
+    ap.add_argument("--scen", help="with a MovingAI --map: the .scen file")
+    ap.add_argument("--cell-size", type=float, help="with a nav2 --map: metres per grid cell (a whole multiple of "
+                    "the map's resolution)")
+    ap.add_argument("--poses", help="with a nav2 --map: YAML list of {start: [x, y], goal: [x, y]} in metres")
+    ap.add_argument("--seed", type=int, default=sim["seed"], help="random instance: seed")
+    ap.add_argument("--density", type=float, default=sim["density"], help="random instance: obstacle density")
+    ap.add_argument("--comm-mode", choices=COMM_MODES, default=None,
+                    help="override the policy file's comm mode")
+    ap.add_argument("--agents-per-process", type=int, default=1, help="agent nodes hosted by one process")
+    ap.add_argument("--episodes", type=int, default=sim["episodes"])
+    ap.add_argument("--max-steps", type=int, default=sim["max_steps"], help="0: the paper's limit for the map size")
+    ap.add_argument("--step-deadline", type=float, default=sim["step_deadline_s"],
+                    help="simulator's per-step deadline (s)")
+    ap.add_argument("--wait-timeout", type=float, default=agents["request_timeout_s"],
+                    help="agents' bounded wait per round (s)")
+    ap.add_argument("--start-timeout", type=float, default=sim["start_timeout_s"],
+                    help="give up if peers are not matched (s)")
+    ap.add_argument("--lost-after", type=int, default=sim["lost_after_steps"],
+                    help="missed steps before an agent is declared lost")
+    ap.add_argument("--inject-drop-rate", type=float, default=agents["inject_drop_rate"],
+                    help="fault injection: each agent drops this fraction of incoming requests and replies")
+    ap.add_argument("--inject-delay", type=float, default=agents["inject_delay_s"],
+                    help="fault injection: each agent delays incoming requests and replies by this many seconds")
+    ap.add_argument("--best-effort", action="store_true", help="best-effort QoS on the protocol topics")
+    ap.add_argument("--bag", action="store_true", help="record the protocol topics to OUT/bag (rosbag2)")
+    ap.add_argument("--bag-storage", choices=["mcap", "sqlite3"], default=monitor["bag_storage"],
+                    help="rosbag2 storage of --bag: mcap (Jazzy's default, Foxglove opens it) or sqlite3")
+    ap.add_argument("--markers", action="store_true", help="agents publish visualization_msgs/MarkerArray")
+    ap.add_argument("--respawn", action="store_true", help="restart agent processes that die")
+    ap.add_argument("--pose-source", choices=["grid", "robots"], default=sim["pose_source"],
+                    help="robots: cells come from /agent_i/pose (geometry_msgs/PoseStamped) of real robots")
+    ap.add_argument("--fake-robots", action="store_true",
+                    help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
+    ap.add_argument("--shield", choices=list(SHIELDS), default=sim["shield"],
+                    help="cs-pibt: the simulator's conflict rule becomes CS-PIBT over the agents' Q values; "
+                         "distributed: the agents agree on their moves among themselves (default none)")
+    ap.add_argument("--shield-stall-steps", type=int, default=DEFAULT_STALL_STEPS,
+                    help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's order")
+    ap.add_argument("--shield-top-priority", action="store_true",
+                    help="cs-pibt: the top-priority agent always takes PIBT's distance order")
+    ap.add_argument("--shield-rescue-after", type=int, default=DEFAULT_RESCUE_AFTER,
+                    help="an agent no closer to its goal for this many steps starts a rescue: cs-pibt: the expert's "
+                         "plan for a few steps; distributed: a local plan by that agent for its field of view "
+                         "(0: never)")
+    ap.add_argument("--shield-rescue-steps", type=int, default=DEFAULT_RESCUE_STEPS,
+                    help="steps of the plan one rescue executes")
+    ap.add_argument("--shield-flood-rounds", type=int, default=DEFAULT_FLOOD_ROUNDS,
+                    help="distributed: announce rounds (hops of neighbours an agent plans with)")
+    ap.add_argument("--shield-commit-depth", type=int, default=DEFAULT_COMMIT_DEPTH,
+                    help="distributed: the longest chain of commits")
+    ap.add_argument("--shield-timeout", type=float, default=agents["shield_timeout_s"],
+                    help="distributed: bounded wait of each shield round, seconds")
+    ap.add_argument("--no-auth", action="store_true",
+                    help="do not sign protocol messages (by default each run gets a fresh swarm key)")
+    ap.add_argument("--executor", choices=list(EXECUTORS), default=sim["executor"],
+                    help="rclpy executor of every node (events: the C++ EventsExecutor, cheaper per callback)")
+    ap.add_argument("--shared-weights", action=argparse.BooleanOptionalAction, default=True,
+                    help="agent processes map one copy of the policy weights (better use of the caches)")
+    ap.add_argument("--discovery", choices=["auto", "server", "simple"], default="auto",
+                    help="server: start a Fast DDS discovery server and make every node its client; simple: every "
+                         f"participant discovers every other (O(N^2)); auto: server above {SERVER_ABOVE} processes")
+    ap.add_argument("--discovery-server", metavar="HOST:PORT", default="",
+                    help="with --discovery server: use this running discovery server (other hosts' swarm members "
+                         "use it too) instead of starting one on 127.0.0.1")
+    ap.add_argument("--serve-discovery", action="store_true",
+                    help="start the discovery server of --discovery-server here, listening on its HOST:PORT")
+    ap.add_argument("--agents-here", default="all", metavar="IDS",
+                    help="which agents this launcher runs: all, none, or ids like 0-3,8 (a swarm across hosts runs "
+                         "the rest on other hosts, each with its own dcc-swarm --no-sim)")
+    ap.add_argument("--no-sim", action="store_true",
+                    help="run no simulator or monitor here (another host does): only --agents-here, until the "
+                         "simulator's status says the run ended")
+    ap.add_argument("--spawn", choices=["fork", "exec"], default="fork",
+                    help="fork: agent processes are forked from one parent that loaded torch and the policy once "
+                         "(fast start, pages shared); exec: each agent process starts its own interpreter")
+    ap.add_argument("--quiet", action="store_true", help="no per-step line (as --progress none)")
+    ap.add_argument("--progress", choices=PROGRESS_MODES, default="auto",
+                    help="per-step display: one live line (bar), a line per step (lines); auto: bar on a terminal")
+    ap.add_argument("--out", required=True, help="output directory")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    counts = args.agents
+    if len(counts) > 1 and (args.test_set or args.poses or args.episodes > 1):
+        print("dcc-swarm: several --agents counts go with a random instance or --map, one episode each",
+              file=sys.stderr)
+        return 2
+    if args.map is None and (args.scen or args.cell_size is not None or args.poses):
+        print("dcc-swarm: --scen, --cell-size and --poses go with --map", file=sys.stderr)
+        return 2
+    if args.map and args.test_set:
+        print("dcc-swarm: give --map or --test-set, not both", file=sys.stderr)
+        return 2
+    if len(counts) == 1:
+        args.agents = counts[0]
+        return run(args)
+    code = 0
+    for n in counts:  # the MovingAI convention: the same scenario's first N agents for increasing N
+        one = argparse.Namespace(**{**vars(args), "agents": n, "out": str(Path(args.out) / f"{n}agents")})
+        print(f"dcc-swarm: {n} agents -> {one.out}", flush=True)
+        code = max(code, run(one))
+        if code == 130:  # interrupted: stop the series
+            break
+    return code
+
+
+def run(args: argparse.Namespace) -> int:
+    """One swarm run of ``args`` (``args.agents`` one count)."""
+    if not Path(args.policy).is_file():
+        print(f"dcc-swarm: policy file {args.policy} does not exist", file=sys.stderr)
+        return 2
+    for kind, path in (("test set", args.test_set), ("map", args.map), ("scenario", args.scen),
+                       ("poses file", args.poses)):
+        if path and not Path(path).is_file():
+            print(f"dcc-swarm: {kind} {path} does not exist", file=sys.stderr)
+            return 2
+    if args.agents_per_process < 1 or args.agents < 1 or args.episodes < 1:
+        print("dcc-swarm: --agents, --agents-per-process and --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if args.shield_stall_steps < 0:
+        print(f"dcc-swarm: --shield-stall-steps must be >= 0, got {args.shield_stall_steps}", file=sys.stderr)
+        return 2
+    if args.shield_flood_rounds < 1 or args.shield_commit_depth < 1 or args.shield_timeout <= 0:
+        print(f"dcc-swarm: --shield-flood-rounds and --shield-commit-depth must be >= 1 and --shield-timeout > 0, "
+              f"got {args.shield_flood_rounds}, {args.shield_commit_depth} and {args.shield_timeout}", file=sys.stderr)
+        return 2
+    if args.shield_rescue_after < 0 or args.shield_rescue_steps < 1:
+        print(f"dcc-swarm: --shield-rescue-after must be >= 0 and --shield-rescue-steps >= 1, got "
+              f"{args.shield_rescue_after} and {args.shield_rescue_steps}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("trace.jsonl", "sim_results.jsonl", "comm_steps.jsonl", "summary.json", "monitor_summary.json"):
+        (out / stale).unlink(missing_ok=True)
+    for old_log in (out / "logs").glob("*.log"):
+        old_log.unlink()
+    try:
+        n = instance_size(args, out)
+        agents_here(args.agents_here, n)  # checked here: a bad list stops the run before anything starts
+    except (ValueError, FileNotFoundError) as err:
+        print(f"dcc-swarm: {err}", file=sys.stderr)
+        return 2
+    files = write_params(out, args, n)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    processes = -(-n // args.agents_per_process)
+    try:
+        discovery, server_address, server_argv = discovery_plan(args, processes)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"dcc-swarm: {err}", file=sys.stderr)
+        return 2
+    if discovery == "server":
+        env[DISCOVERY_ENV] = server_address  # every participant is a client of the server
+    else:
+        env.pop(DISCOVERY_ENV, None)
+    profile = transport_profile(args, n)
+    if profile is not None:
+        env.update(profile_env(profile, env))
+    if server_argv is not None and env.get(PROFILES_ENV) in (str(LOOPBACK_PROFILE), str(UDP_PROFILE)):
+        # The discovery server reads no profile from the environment: it takes its own, in the participants'
+        # file, by flag (above all its socket buffers: it receives every participant's announcements).
+        server_argv += ["-x", f"{SERVER_PROFILE}@{env[PROFILES_ENV]}"]
+    if args.no_auth:
+        env.pop(SWARM_KEY_ENV, None)
+    elif not env.get(SWARM_KEY_ENV):
+        env[SWARM_KEY_ENV] = secrets.token_hex(16)  # children inherit it; it is never written to disk
+    launcher = Launcher(args)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        launcher.interrupted = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    where = f" at {server_address}" if server_address else ""
+    print(f"dcc-swarm: {n} agents in {processes} processes, {discovery} discovery{where}; logs in {out / 'logs'}",
+          flush=True)
+    launcher.spawn_all(n, files, env, server_argv)
+    try:
+        launcher.watch(env)
+    finally:
+        if not launcher.interrupted and not launcher.failure and not args.no_sim:
+            wait_for_monitor(out, timeout_s=90.0)
+        launcher.stop_all()
+        shutil.rmtree(out / "weights", ignore_errors=True)  # the shared weights file (a copy of the policy's)
+    summary = summarize(out, launcher.started)
+    summary["discovery"] = discovery
+    summary["respawns"] = launcher.respawns
+    if not launcher.failure and not launcher.interrupted and not summary["episodes"] and not args.no_sim:
+        launcher.failure = "the simulator ended without running an episode (see " + str(out / "logs" / "sim.log") + ")"
+    if (report := read_start_failure(out)) is not None:
+        summary["start_failure"] = report
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if launcher.failure:
+        print(f"dcc-swarm: {launcher.failure}", file=sys.stderr)
+        return 1
+    if launcher.interrupted:
+        print("dcc-swarm: interrupted; every child stopped; partial results in " + str(out), file=sys.stderr)
+        return 130
+    print(f"dcc-swarm: {'success' if summary['success'] else 'failure'} in {summary['steps']} steps, "
+          f"{summary['requests']} requests, {summary['messages']} messages, {summary['bytes']} bytes, "
+          f"step time median {summary['step_time_ms']['median']:.1f} ms -> {out / 'summary.json'}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
