@@ -16,6 +16,7 @@ Several agents can share one process (`agent_ids` parameter): one policy file, o
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -73,6 +74,8 @@ from .topics import (
 )
 
 ProtocolMessage = wire.WireRequest | wire.WireReply
+
+FAULT_CONTROL_ENV = "DCC_FAULT_CONTROL"  # a file of loss and delay to apply now (scripts/soak.py writes it)
 
 
 class Phase(Enum):
@@ -194,6 +197,12 @@ class AgentNode(Node):
             raise ValueError("inject_drop_rate must be in [0, 1) and inject_delay_s >= 0")
         self.inject_rng = np.random.default_rng([config.inject_seed, agent_id])
         self.injected = 0
+        # Loss and delay that change while the agent runs (a soak's bursts): the JSON file {"drop_rate", "delay_s"}
+        # that DCC_FAULT_CONTROL names, read again whenever it changes. Nothing is read unless it is set.
+        self.fault_control = os.environ.get(FAULT_CONTROL_ENV, "")
+        self.fault_control_mtime = 0
+        if self.fault_control:
+            self.create_timer(0.5, self.read_fault_control)
         self.hidden = torch.zeros(int(policy.hidden_size))
         self.episode_id: int | None = None
         self.work: StepWork | None = None
@@ -253,6 +262,20 @@ class AgentNode(Node):
                 if self.distributed:
                     self._outbox(self.shield_out, ShieldMessage, shield_topic, j)
                     self.seen_shielders.add(j)
+
+    def read_fault_control(self) -> None:
+        try:
+            mtime = os.stat(self.fault_control).st_mtime_ns
+            if mtime == self.fault_control_mtime:
+                return
+            with open(self.fault_control) as fh:
+                spec = json.load(fh)
+            rate, delay = float(spec.get("drop_rate", 0.0)), float(spec.get("delay_s", 0.0))
+        except (OSError, ValueError, TypeError, AttributeError):
+            return  # absent, or half written: the next read takes it
+        self.fault_control_mtime = mtime
+        if 0.0 <= rate < 1.0 and delay >= 0.0:
+            self.drop_rate, self.delay_s = rate, delay
 
     def inject(self, msg: bytes, handler) -> None:  # noqa: ANN001
         """The transport's fault injector: drop or delay incoming protocol messages as configured."""

@@ -67,6 +67,23 @@ def _load_type_supports() -> None:
         check_for_type_support(msg_type)
 
 
+def _release_forkserver_liveness() -> None:
+    """Close this child's copy of the launcher's end of the forkserver's liveness pipe.
+
+    multiprocessing hands every forked child that write end; while any child holds it, the forkserver never reads
+    EOF when the launcher dies (SIGKILL), so it never exits, and its children's parent-death signal never fires:
+    a killed launcher left every agent running. Without it, the forkserver exits with the launcher."""
+    from multiprocessing import forkserver
+
+    fd = getattr(forkserver._forkserver, "_forkserver_alive_fd", None)
+    if fd is not None:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+        forkserver._forkserver._forkserver_alive_fd = None
+
+
 def run_agent(argv: list[str], env: dict[str, str], log_path: str, name: str) -> None:
     """The forked child: log to `log_path`, take `env`, die with the forkserver, then `dcc_agent` main."""
     fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -76,6 +93,7 @@ def run_agent(argv: list[str], env: dict[str, str], log_path: str, name: str) ->
     sys.stdout.reconfigure(line_buffering=True)
     sys.stderr.reconfigure(line_buffering=True)
     die_with_parent(signal.SIGTERM)  # the forkserver dies with the launcher; its children follow
+    _release_forkserver_liveness()
     set_process_name(name)  # `ps -o comm` / psutil name(): which agent this is
     os.setpgrp()
     os.environ.clear()
