@@ -26,6 +26,8 @@ dcc_sim:
     instance_path: ""     # .npz of grid, starts, goals, for renderers
     pose_source: grid     # grid, or robots: cells from /agent_<i>/pose
     robot_deadline_s: 30.0
+    robot_pose_type: pose_stamped  # or pose_with_covariance (localization's output, e.g. AMCL)
+    robot_pose_topic: pose  # under /agent_<i>; amcl_pose for nav2's AMCL
     shield: none          # none (the paper's rule), cs-pibt (central), or distributed (the agents agree)
     shield_top_priority: false
     executor: events      # every node: events (rclpy's C++ EventsExecutor) or single (SingleThreadedExecutor)
@@ -70,5 +72,7 @@ dcc_fake_robots:
     noise_std: 0.05       # metres, on every reported pose
     rate_hz: 30.0
     seed: 0
+    pose_type: pose_stamped
+    pose_topic: pose
     stuck_ids: [-1]       # robots that never move; -1: none
     executor: events

@@ -1,7 +1,8 @@
 """`dcc_fake_robots`: simulated robots for the real-robot pose path.
 
 Each robot starts where `/dcc/poses` first puts it, drives toward its latest `/agent_<i>/goal_pose` at a
-bounded speed, and reports a noisy `geometry_msgs/PoseStamped` on `/agent_<i>/pose` at `rate_hz`. Robots
+bounded speed, and reports a noisy pose at `rate_hz`: `geometry_msgs/PoseStamped` on `/agent_<i>/pose`, or, as a
+localization stack would, PoseWithCovarianceStamped (`pose_type: pose_with_covariance`, `pose_topic: amcl_pose`). Robots
 listed in `stuck_ids` never move (to exercise the simulator's robot deadline).
 """
 
@@ -15,6 +16,7 @@ from geometry_msgs.msg import PoseArray, PoseStamped
 from rclpy.node import Node
 
 from .params import declare_config
+from .pose_source import MAP_FRAME, POSE_TYPES, pose_of
 from .qos import EVENT_QOS, LATCHED_QOS
 from .runtime import run_node
 from .topics import POSES_TOPIC, goal_pose_topic, robot_pose_topic
@@ -30,6 +32,8 @@ class FakeRobotsConfig:
     rate_hz: float = 30.0
     seed: int = 0
     stuck_ids: list[int] = field(default_factory=lambda: [-1])  # -1: none (an integer array needs an element)
+    pose_type: str = "pose_stamped"  # or pose_with_covariance
+    pose_topic: str = "pose"  # under /agent_<i>
 
 
 class FakeRobots(Node):
@@ -44,7 +48,11 @@ class FakeRobots(Node):
         self.rng = np.random.default_rng(c.seed)
         self.pos: np.ndarray | None = None  # (n, 2) true metric positions
         self.goal: np.ndarray | None = None
-        self.pose_pubs = [self.create_publisher(PoseStamped, robot_pose_topic(i), EVENT_QOS) for i in range(self.n)]
+        if c.pose_type not in POSE_TYPES:
+            raise ValueError(f"pose_type must be one of {', '.join(POSE_TYPES)}, got {c.pose_type!r}")
+        self.pose_type = POSE_TYPES[c.pose_type]
+        self.pose_pubs = [self.create_publisher(self.pose_type, robot_pose_topic(i, c.pose_topic), EVENT_QOS)
+                          for i in range(self.n)]
         for i in range(self.n):
             self.create_subscription(PoseStamped, goal_pose_topic(i), lambda m, i=i: self.on_goal(i, m), LATCHED_QOS)
         self.create_subscription(PoseArray, POSES_TOPIC, self.on_initial_poses, LATCHED_QOS)
@@ -69,10 +77,11 @@ class FakeRobots(Node):
         noisy = self.pos + self.rng.normal(0.0, self.noise, self.pos.shape)
         now = self.get_clock().now().to_msg()
         for i, pub in enumerate(self.pose_pubs):
-            msg = PoseStamped()
-            msg.header.stamp, msg.header.frame_id = now, "map"
-            msg.pose.position.x, msg.pose.position.y = float(noisy[i, 0]), float(noisy[i, 1])
-            msg.pose.orientation.w = 1.0
+            msg = self.pose_type()
+            msg.header.stamp, msg.header.frame_id = now, MAP_FRAME
+            pose = pose_of(msg)
+            pose.position.x, pose.position.y = float(noisy[i, 0]), float(noisy[i, 1])
+            pose.orientation.w = 1.0
             pub.publish(msg)
 
 

@@ -1,9 +1,11 @@
 """Real robots as the simulator's pose source (`pose_source: robots`).
 
-Each robot reports its pose (geometry_msgs/PoseStamped on `/agent_<i>/pose`, in the map frame); the pose is
-mapped to a cell through the map's origin and resolution. After each step the simulator publishes the
-conflict-resolved cells (`/dcc/commanded_poses`) and the next step waits until every robot stands in its
-commanded cell, or until the robot deadline: then the world follows the robots where they are.
+Each robot reports its pose in the map frame: geometry_msgs/PoseStamped on `/agent_<i>/pose` by default, or
+PoseWithCovarianceStamped, what localization publishes (nav2's AMCL: `/agent_<i>/amcl_pose`), with
+`robot_pose_type: pose_with_covariance` and `robot_pose_topic: amcl_pose`. The pose is mapped to a cell through
+the map's origin and resolution; a report in another frame than `map` is dropped (the simulator looks up no TF).
+After each step the simulator publishes the conflict-resolved cells (`/dcc/commanded`) and the next step waits
+until every robot stands in its commanded cell, or until the robot deadline: then the world follows the robots.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped
 from rclpy.node import Node
 
 from .drops import DropCounter
@@ -21,6 +23,12 @@ from .qos import EVENT_QOS
 from .topics import robot_pose_topic
 
 Cell = tuple[int, int]
+POSE_TYPES = {"pose_stamped": PoseStamped, "pose_with_covariance": PoseWithCovarianceStamped}
+MAP_FRAME = "map"
+
+
+def pose_of(msg: PoseStamped | PoseWithCovarianceStamped) -> Pose:
+    return msg.pose.pose if isinstance(msg, PoseWithCovarianceStamped) else msg.pose
 
 
 class RobotPoses:
@@ -28,7 +36,10 @@ class RobotPoses:
 
     def __init__(self, node: Node, num_agents: int, map_shape: tuple[int, int], resolution: float,
                  origin: tuple[float, float], deadline_s: float, drops: DropCounter,
-                 on_arrived: Callable[[np.ndarray, list[int]], None]) -> None:
+                 on_arrived: Callable[[np.ndarray, list[int]], None], pose_type: str = "pose_stamped",
+                 topic: str = "pose") -> None:
+        if pose_type not in POSE_TYPES:
+            raise ValueError(f"robot_pose_type must be one of {', '.join(POSE_TYPES)}, got {pose_type!r}")
         self.node, self.n, self.shape = node, num_agents, map_shape
         self.resolution, self.origin, self.deadline_s = resolution, origin, deadline_s
         self.drops = drops
@@ -37,7 +48,8 @@ class RobotPoses:
         self.commanded: list[Cell] | None = None
         self.driving_since = 0.0
         for i in range(num_agents):
-            node.create_subscription(PoseStamped, robot_pose_topic(i), lambda m, i=i: self.on_pose(i, m), EVENT_QOS)
+            node.create_subscription(POSE_TYPES[pose_type], robot_pose_topic(i, topic),
+                                     lambda m, i=i: self.on_pose(i, m), EVENT_QOS)
         self.timer = node.create_timer(0.1, self.check)
         self.timer.cancel()
 
@@ -49,10 +61,14 @@ class RobotPoses:
         """Every robot's cell; ``fallback``'s row for one that has not reported."""
         return np.array([self.cells.get(i, tuple(map(int, fallback[i]))) for i in range(self.n)], dtype=np.int64)
 
-    def on_pose(self, agent: int, msg: PoseStamped) -> None:
-        cell = point_to_cell(msg.pose.position.x, msg.pose.position.y, self.resolution, self.origin)
+    def on_pose(self, agent: int, msg: PoseStamped | PoseWithCovarianceStamped) -> None:
+        if msg.header.frame_id != MAP_FRAME:
+            self.drops.drop("pose-wrong-frame", f"agent {agent} in frame {msg.header.frame_id!r}, not {MAP_FRAME!r}")
+            return
+        position = pose_of(msg).position
+        cell = point_to_cell(position.x, position.y, self.resolution, self.origin)
         if not (0 <= cell[0] < self.shape[0] and 0 <= cell[1] < self.shape[1]):
-            self.drops.drop("pose-off-map", f"agent {agent} at ({msg.pose.position.x:.2f}, {msg.pose.position.y:.2f})")
+            self.drops.drop("pose-off-map", f"agent {agent} at ({position.x:.2f}, {position.y:.2f})")
             return
         self.cells[agent] = cell
         if self.commanded is not None:

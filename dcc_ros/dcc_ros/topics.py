@@ -50,5 +50,6 @@ def goal_pose_topic(agent_id: int) -> str:
     return f"{agent_ns(agent_id)}/goal_pose"
 
 
-def robot_pose_topic(agent_id: int) -> str:
-    return f"{agent_ns(agent_id)}/pose"
+def robot_pose_topic(agent_id: int, name: str = "pose") -> str:
+    """A robot's pose report: `pose` (PoseStamped) by default, or e.g. `amcl_pose` (localization's output)."""
+    return f"{agent_ns(agent_id)}/{name}"
