@@ -46,14 +46,7 @@ from dcc_core.data import testsets
 from dcc_core.data.trace import TraceStep, TraceWriter
 from dcc_core.episode import Episode
 from dcc_core.planning import expert
-from dcc_core.planning.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
-from dcc_core.planning.shield import (
-    DEFAULT_RESCUE_AFTER,
-    DEFAULT_RESCUE_STEPS,
-    DEFAULT_STALL_STEPS,
-    SHIELDS,
-    ShieldConfig,
-)
+from dcc_core.planning.shield import ShieldConfig, add_shield_arguments, shield_config
 from dcc_core.policy.protocol import COMM_MODES
 from dcc_core.world.grid import ACTIONS, STAY, UNREACHABLE
 from dcc_core.world.mapf import MAPFWorld, default_max_steps, fov_neighbours
@@ -476,35 +469,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-steps", type=_positive_int,
                         help="step limit per case (default the paper's: 256 up to 40x40 maps, 386 beyond)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--shield", choices=SHIELDS, default="none",
-                        help="learned policies: cs-pibt makes every step collision-free over the policy's Q "
-                             "values (default none: the world's own rule, the paper's setting)")
-    parser.add_argument("--shield-stall-steps", type=_non_negative_int, default=DEFAULT_STALL_STEPS,
-                        help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's "
-                             f"distance order (0: never; default {DEFAULT_STALL_STEPS})")
-    parser.add_argument("--shield-top-priority", action="store_true",
-                        help="cs-pibt: the top-priority agent always takes PIBT's distance order")
-    parser.add_argument("--shield-rescue-after", type=_non_negative_int, default=DEFAULT_RESCUE_AFTER,
-                        help="when an agent has not come closer to its goal for this many steps, rescue: cs-pibt runs "
-                             "the expert's plan for a while, distributed: that agent plans for the agents in its field "
-                             f"of view (0: never; default {DEFAULT_RESCUE_AFTER})")
-    parser.add_argument("--shield-rescue-steps", type=_positive_int, default=DEFAULT_RESCUE_STEPS,
-                        help=f"steps of the plan a rescue executes (default {DEFAULT_RESCUE_STEPS})")
-    parser.add_argument("--shield-flood-rounds", type=_positive_int, default=DEFAULT_FLOOD_ROUNDS,
-                        help="distributed: announce rounds, how many hops of neighbours an agent plans with "
-                             f"(default {DEFAULT_FLOOD_ROUNDS})")
-    parser.add_argument("--shield-commit-depth", type=_positive_int, default=DEFAULT_COMMIT_DEPTH,
-                        help=f"distributed: the longest chain of commits (default {DEFAULT_COMMIT_DEPTH})")
-    parser.add_argument("--shield-message-loss", type=_loss_rate, default=0.0,
+    add_shield_arguments(parser)
+    parser.add_argument("--shield-message-loss", type=float, default=0.0,
                         help="distributed: drop this share of the shield's messages at random (seeded)")
     return parser
-
-
-def _loss_rate(text: str) -> float:
-    value = _positive_float(text) if text.strip() not in ("0", "0.0") else 0.0
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text!r}")
-    return value
 
 
 def load_sets(paths: Sequence[Path], cases: int | None) -> list[TestSet]:
@@ -533,11 +501,11 @@ def scenario_sets(map_path: Path, scen_paths: Sequence[Path], agent_counts: Sequ
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit,
-                      ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority,
-                                   args.shield_rescue_after, args.shield_rescue_steps,
-                                   flood_rounds=args.shield_flood_rounds, commit_depth=args.shield_commit_depth,
-                                   message_loss=args.shield_message_loss))
+    try:
+        shield = shield_config(args, message_loss=args.shield_message_loss)
+    except ValueError as err:
+        parser.error(str(err))
+    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit, shield)
     if spec.builtin and (args.comm_mode or args.form or args.shield != "none"):
         parser.error(f"--comm-mode, --form and --shield apply to learned policies, not to the built-in {spec.name!r}")
     if (args.test_set is None) == (args.map is None):

@@ -66,6 +66,7 @@ __all__ = [
     "ShieldMemory",
     "ShieldView",
     "candidate_cells",
+    "check_shield_settings",
     "decode_payload",
     "encode_payload",
     "kind_of",
@@ -86,6 +87,24 @@ CONFLICT_RADIUS = 2  # Manhattan: two agents farther apart can neither claim one
 _GOLDEN = 0.6180339887498949
 PLAN_PRIORITY = 1e6  # added to the priority of an agent on a rescue plan
 RESCUE_ITERATIONS = 2000  # LaCAM's budget for a local plan (iterations, not seconds: every run plans alike)
+
+
+def check_shield_settings(stall_steps: int, rescue_after: int, rescue_steps: int,
+                          flood_rounds: int = DEFAULT_FLOOD_ROUNDS, commit_depth: int = DEFAULT_COMMIT_DEPTH,
+                          rescue_iterations: int = 1, message_loss: float = 0.0) -> None:
+    """The one check of the shields' settings, for ShieldConfig and for a ROS agent (which imports no central
+    shield); raises ValueError naming the setting."""
+    if stall_steps < 0:
+        raise ValueError(f"shield stall steps must be >= 0, got {stall_steps}")
+    if rescue_after < 0:
+        raise ValueError(f"shield rescue-after must be >= 0, got {rescue_after}")
+    if not 0.0 <= message_loss < 1.0:
+        raise ValueError(f"shield message loss must be in [0, 1), got {message_loss}")
+    if flood_rounds < 1 or commit_depth < 1:
+        raise ValueError(f"shield flood rounds and commit depth must be >= 1, got {flood_rounds} and {commit_depth}")
+    if rescue_steps < 1 or rescue_iterations < 1:
+        raise ValueError(f"shield rescue steps and iterations must be >= 1, got {rescue_steps} and "
+                         f"{rescue_iterations}")
 
 
 def _manhattan(a: Cell, b: Cell) -> int:

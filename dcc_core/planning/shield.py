@@ -31,6 +31,7 @@ Ties are broken without chance: equal Q values by action order, PIBT's distance 
 
 from __future__ import annotations
 
+import argparse
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,6 +44,7 @@ from dcc_core.planning.distributed_shield import (
     DEFAULT_RESCUE_AFTER,
     DEFAULT_RESCUE_STEPS,
     DEFAULT_STALL_STEPS,
+    check_shield_settings,
 )
 from dcc_core.planning.expert import (
     PIBT,
@@ -62,14 +64,20 @@ __all__ = [
     "DEFAULT_RESCUE_ITERATIONS",
     "DEFAULT_RESCUE_STEPS",
     "DEFAULT_STALL_STEPS",
+    "NO_RESCUE",
     "SHIELDS",
     "CSPIBTShield",
     "GroupStall",
     "ShieldConfig",
+    "add_shield_arguments",
     "cs_pibt",
+    "shield_config",
 ]
 
 SHIELDS = ("none", "cs-pibt", "distributed")
+# The bare CS-PIBT rule (``CSPIBTShield``'s default, the planning teacher's) has no rescue; ShieldConfig, which every
+# CLI and node builds, defaults to DEFAULT_RESCUE_AFTER.
+NO_RESCUE = 0
 # The settings both shields share live with the distributed one, which the agents import without the planner.
 DEFAULT_RESCUE_ITERATIONS = 4000
 
@@ -243,14 +251,9 @@ class CSPIBTShield:
 
     def __init__(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None,
                  stall_steps: int = DEFAULT_STALL_STEPS, top_priority: bool = False,
-                 rescue_after: int = 0, rescue_steps: int = DEFAULT_RESCUE_STEPS,
+                 rescue_after: int = NO_RESCUE, rescue_steps: int = DEFAULT_RESCUE_STEPS,
                  rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS, group_rescue: bool = True) -> None:
-        for name, value in (("stall_steps", stall_steps), ("rescue_after", rescue_after)):
-            if value < 0:
-                raise ValueError(f"{name} must be >= 0, got {value}")
-        for name, value in (("rescue_steps", rescue_steps), ("rescue_iterations", rescue_iterations)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
+        check_shield_settings(stall_steps, rescue_after, rescue_steps, rescue_iterations=rescue_iterations)
         self.grid, _, self.goals = checked_instance(grid, goals, goals, "goal")
         dist = distance_maps(self.grid, self.goals) if dist is None else np.asarray(dist)
         self.inst = FlatInstance(self.grid, self.goals, dist)
@@ -338,7 +341,7 @@ class ShieldConfig:
     name: str = "none"
     stall_steps: int = DEFAULT_STALL_STEPS
     top_priority: bool = False
-    rescue_after: int = DEFAULT_RESCUE_AFTER  # 0: no rescue
+    rescue_after: int = DEFAULT_RESCUE_AFTER  # NO_RESCUE (0): never
     rescue_steps: int = DEFAULT_RESCUE_STEPS
     rescue_iterations: int = DEFAULT_RESCUE_ITERATIONS
     # "distributed" (dcc_core.planning.distributed_shield): announce rounds and the longest commit chain.
@@ -349,18 +352,8 @@ class ShieldConfig:
     def __post_init__(self) -> None:
         if self.name not in SHIELDS:
             raise ValueError(f"unknown shield {self.name!r}: expected one of {', '.join(SHIELDS)}")
-        if self.stall_steps < 0:
-            raise ValueError(f"shield stall steps must be >= 0, got {self.stall_steps}")
-        if self.rescue_after < 0:
-            raise ValueError(f"shield rescue-after must be >= 0, got {self.rescue_after}")
-        if not 0.0 <= self.message_loss < 1.0:
-            raise ValueError(f"shield message loss must be in [0, 1), got {self.message_loss}")
-        if self.flood_rounds < 1 or self.commit_depth < 1:
-            raise ValueError(f"shield flood rounds and commit depth must be >= 1, got {self.flood_rounds} "
-                             f"and {self.commit_depth}")
-        if self.rescue_steps < 1 or self.rescue_iterations < 1:
-            raise ValueError(f"shield rescue steps and iterations must be >= 1, got {self.rescue_steps} "
-                             f"and {self.rescue_iterations}")
+        check_shield_settings(self.stall_steps, self.rescue_after, self.rescue_steps, self.flood_rounds,
+                              self.commit_depth, self.rescue_iterations, self.message_loss)
 
     def make(self, grid: np.ndarray, goals: np.ndarray, dist: np.ndarray | None = None) -> CSPIBTShield | None:
         """The shield for one episode (central: ``CSPIBTShield``; "distributed": the in-process round simulator of
@@ -375,3 +368,36 @@ class ShieldConfig:
                                      rescue_steps=self.rescue_steps)
         return CSPIBTShield(grid, goals, dist, self.stall_steps, self.top_priority, self.rescue_after,
                             self.rescue_steps, self.rescue_iterations)
+
+
+def add_shield_arguments(parser: argparse.ArgumentParser, default: str = "none") -> None:
+    """The shield flags of every CLI that runs episodes (dcc-eval, dcc-swarm); ``shield_config`` turns them into
+    the checked ShieldConfig. ``default``: the ``--shield`` a run gets without the flag."""
+    parser.add_argument("--shield", choices=SHIELDS, default=default,
+                        help="learned policies: cs-pibt makes every step collision-free by CS-PIBT over the policy's "
+                             "Q values (central); distributed: the agents agree on their moves among themselves; "
+                             f"none: the world's own rule, the paper's setting (default {default})")
+    parser.add_argument("--shield-stall-steps", type=int, default=DEFAULT_STALL_STEPS,
+                        help="an agent no closer to its goal than this many steps ago takes PIBT's distance order "
+                             f"(0: never; default {DEFAULT_STALL_STEPS})")
+    parser.add_argument("--shield-top-priority", action="store_true",
+                        help="cs-pibt: the top-priority agent always takes PIBT's distance order")
+    parser.add_argument("--shield-rescue-after", type=int, default=DEFAULT_RESCUE_AFTER,
+                        help="when an agent has not come closer to its goal for this many steps, rescue: cs-pibt runs "
+                             "the expert's plan for a while, distributed: that agent plans for the agents in its field "
+                             f"of view (0: never; default {DEFAULT_RESCUE_AFTER})")
+    parser.add_argument("--shield-rescue-steps", type=int, default=DEFAULT_RESCUE_STEPS,
+                        help=f"steps of the plan a rescue executes (default {DEFAULT_RESCUE_STEPS})")
+    parser.add_argument("--shield-flood-rounds", type=int, default=DEFAULT_FLOOD_ROUNDS,
+                        help="distributed: announce rounds, how many hops of neighbours an agent plans with "
+                             f"(default {DEFAULT_FLOOD_ROUNDS})")
+    parser.add_argument("--shield-commit-depth", type=int, default=DEFAULT_COMMIT_DEPTH,
+                        help=f"distributed: the longest chain of commits (default {DEFAULT_COMMIT_DEPTH})")
+
+
+def shield_config(args: argparse.Namespace, message_loss: float = 0.0) -> ShieldConfig:
+    """The ShieldConfig of ``add_shield_arguments``' flags; raises ValueError (ShieldConfig's check) when one is
+    out of range."""
+    return ShieldConfig(args.shield, args.shield_stall_steps, args.shield_top_priority, args.shield_rescue_after,
+                        args.shield_rescue_steps, flood_rounds=args.shield_flood_rounds,
+                        commit_depth=args.shield_commit_depth, message_loss=message_loss)

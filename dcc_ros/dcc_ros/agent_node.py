@@ -42,6 +42,7 @@ from dcc_core.planning.distributed_shield import (
     DEFAULT_STALL_STEPS,
     ShieldAgent,
     ShieldMemory,
+    check_shield_settings,
     decode_payload,
     encode_payload,
     kind_of,
@@ -176,10 +177,10 @@ class AgentNode(Node):
         if config.shield not in ("none", "distributed"):
             raise ValueError(f"agent shield must be 'none' or 'distributed', got {config.shield!r} (the central "
                              "cs-pibt shield runs in the simulator)")
-        if (config.shield_flood_rounds < 1 or config.shield_commit_depth < 1 or config.shield_rescue_steps < 1
-                or config.shield_stall_steps < 0 or config.shield_rescue_after < 0):
-            raise ValueError("shield_flood_rounds, shield_commit_depth and shield_rescue_steps must be >= 1, "
-                             "shield_stall_steps and shield_rescue_after >= 0")
+        check_shield_settings(config.shield_stall_steps, config.shield_rescue_after, config.shield_rescue_steps,
+                              config.shield_flood_rounds, config.shield_commit_depth)
+        if config.shield_timeout_s <= 0:
+            raise ValueError(f"shield_timeout_s must be > 0, got {config.shield_timeout_s}")
         self.shield_config = config
         self.distributed = config.shield == "distributed"
         self.shield_memory = self._new_shield_memory()

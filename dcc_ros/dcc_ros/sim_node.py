@@ -110,6 +110,8 @@ class SimConfig:
     # geometry_msgs/PoseStamped on /agent_<i>/pose, mapped through the map's origin and resolution.
     pose_source: str = "grid"
     robot_deadline_s: float = 30.0
+    robot_pose_type: str = "pose_stamped"  # or pose_with_covariance (localization's output, e.g. AMCL)
+    robot_pose_topic: str = "pose"  # under /agent_<i>: e.g. amcl_pose
     # "cs-pibt": the world's conflict rule becomes CS-PIBT over the agents' Q values (dcc_core.planning.shield).
     # "distributed": the agents agree on their moves themselves; the simulator applies and audits them.
     shield: str = "none"
@@ -158,7 +160,8 @@ class SimNode(Node):
         self.obs_pubs = [self.create_publisher(Observation, observation_topic(i), LATCHED_QOS) for i in range(self.n)]
         self.commanded_pub = self.create_publisher(PoseArray, COMMANDED_TOPIC, LATCHED_QOS)
         self.robots = (RobotPoses(self, self.n, grid.shape, c.resolution, self.origin, c.robot_deadline_s,
-                                  self.drops, self.on_robots_arrived) if c.pose_source == "robots" else None)
+                                  self.drops, self.on_robots_arrived, c.robot_pose_type, c.robot_pose_topic)
+                       if c.pose_source == "robots" else None)
         self.ready: set[int] = set()
         for i in range(self.n):
             self.create_subscription(Bool, ready_topic(i), lambda m, i=i: m.data and self.ready.add(i), LATCHED_QOS)

@@ -24,8 +24,7 @@ import signal
 import sys
 from pathlib import Path
 
-from dcc_core.planning.distributed_shield import DEFAULT_COMMIT_DEPTH, DEFAULT_FLOOD_ROUNDS
-from dcc_core.planning.shield import DEFAULT_RESCUE_AFTER, DEFAULT_RESCUE_STEPS, DEFAULT_STALL_STEPS, SHIELDS
+from dcc_core.planning.shield import add_shield_arguments, shield_config
 from dcc_core.policy.protocol import COMM_MODES
 from dcc_ros.auth import SWARM_KEY_ENV
 from dcc_ros.params import AGENTS, MONITOR, SIM, load_defaults
@@ -92,23 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="robots: cells come from /agent_i/pose (geometry_msgs/PoseStamped) of real robots")
     ap.add_argument("--fake-robots", action="store_true",
                     help="with --pose-source robots: also start dcc_fake_robots (simulated noisy robots)")
-    ap.add_argument("--shield", choices=list(SHIELDS), default=sim["shield"],
-                    help="cs-pibt: the simulator's conflict rule becomes CS-PIBT over the agents' Q values; "
-                         "distributed: the agents agree on their moves among themselves (default none)")
-    ap.add_argument("--shield-stall-steps", type=int, default=DEFAULT_STALL_STEPS,
-                    help="cs-pibt: an agent no closer to its goal than this many steps ago takes PIBT's order")
-    ap.add_argument("--shield-top-priority", action="store_true",
-                    help="cs-pibt: the top-priority agent always takes PIBT's distance order")
-    ap.add_argument("--shield-rescue-after", type=int, default=DEFAULT_RESCUE_AFTER,
-                    help="an agent no closer to its goal for this many steps starts a rescue: cs-pibt: the expert's "
-                         "plan for a few steps; distributed: a local plan by that agent for its field of view "
-                         "(0: never)")
-    ap.add_argument("--shield-rescue-steps", type=int, default=DEFAULT_RESCUE_STEPS,
-                    help="steps of the plan one rescue executes")
-    ap.add_argument("--shield-flood-rounds", type=int, default=DEFAULT_FLOOD_ROUNDS,
-                    help="distributed: announce rounds (hops of neighbours an agent plans with)")
-    ap.add_argument("--shield-commit-depth", type=int, default=DEFAULT_COMMIT_DEPTH,
-                    help="distributed: the longest chain of commits")
+    add_shield_arguments(ap, default=sim["shield"])
     ap.add_argument("--shield-timeout", type=float, default=agents["shield_timeout_s"],
                     help="distributed: bounded wait of each shield round, seconds")
     ap.add_argument("--no-auth", action="store_true",
@@ -180,16 +163,13 @@ def run(args: argparse.Namespace) -> int:
     if args.agents_per_process < 1 or args.agents < 1 or args.episodes < 1:
         print("dcc-swarm: --agents, --agents-per-process and --episodes must be >= 1", file=sys.stderr)
         return 2
-    if args.shield_stall_steps < 0:
-        print(f"dcc-swarm: --shield-stall-steps must be >= 0, got {args.shield_stall_steps}", file=sys.stderr)
+    try:
+        shield_config(args)  # the shield flags' one check
+    except ValueError as err:
+        print(f"dcc-swarm: {err}", file=sys.stderr)
         return 2
-    if args.shield_flood_rounds < 1 or args.shield_commit_depth < 1 or args.shield_timeout <= 0:
-        print(f"dcc-swarm: --shield-flood-rounds and --shield-commit-depth must be >= 1 and --shield-timeout > 0, "
-              f"got {args.shield_flood_rounds}, {args.shield_commit_depth} and {args.shield_timeout}", file=sys.stderr)
-        return 2
-    if args.shield_rescue_after < 0 or args.shield_rescue_steps < 1:
-        print(f"dcc-swarm: --shield-rescue-after must be >= 0 and --shield-rescue-steps >= 1, got "
-              f"{args.shield_rescue_after} and {args.shield_rescue_steps}", file=sys.stderr)
+    if args.shield_timeout <= 0:
+        print(f"dcc-swarm: --shield-timeout must be > 0, got {args.shield_timeout}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
