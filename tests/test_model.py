@@ -281,3 +281,21 @@ def test_replayed_mask_outside_fov_is_refused() -> None:
     with pytest.raises(ValueError, match="outside the requester's field of view"):
         DCCNet().forward_batch(torch.zeros(1, 2, 6, 9, 9), torch.zeros(1, 2, 5), positions, torch.zeros(1, 2, 256),
                                None, mask)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_network_fov_mask_is_the_worlds_field_of_view(seed: int) -> None:
+    """The batched network's mask (scripted into the policy file) and the world's `fov_neighbours` (what every
+    agent's node and the per-agent reference get) name the same neighbours."""
+    from dcc_core.world.mapf import fov_neighbours
+
+    rng = np.random.default_rng(seed)
+    positions = rng.integers(0, 14, size=(2, 24, 2))
+    agent_mask = torch.ones(2, 24, dtype=torch.bool)
+    agent_mask[1, 20:] = False  # padding agents of a smaller case in the batch
+    mask = DCCNet().fov_mask(torch.from_numpy(positions), agent_mask)
+    for b, n in ((0, 24), (1, 20)):
+        expected = torch.zeros(24, 24, dtype=torch.bool)
+        for i, (ids, _) in enumerate(fov_neighbours(positions[b, :n])):
+            expected[i, torch.from_numpy(ids)] = True
+        assert torch.equal(mask[b], expected)

@@ -241,7 +241,7 @@ def test_bad_input_is_refused_in_one_line() -> None:
         ShieldConfig("cs-pibt", rescue_after=-1)
     with pytest.raises(ValueError, match="rescue steps and iterations must be >= 1"):
         ShieldConfig("cs-pibt", rescue_steps=0)
-    with pytest.raises(ValueError, match="rescue_iterations must be >= 1"):
+    with pytest.raises(ValueError, match="rescue steps and iterations must be >= 1"):
         CSPIBTShield(grid, goals, rescue_iterations=0)
 
 
@@ -283,7 +283,7 @@ def test_dcc_eval_shield_flags(lively_policy, tmp_path) -> None:  # noqa: ANN001
     assert refused.returncode == 2 and "--shield apply to learned policies" in refused.stderr
     bad = subprocess.run([*base, "--policy", str(lively_policy), "--shield-stall-steps", "-1"],
                          capture_output=True, text=True)
-    assert bad.returncode == 2 and "non-negative integer" in bad.stderr
+    assert bad.returncode == 2 and "shield stall steps must be >= 0, got -1" in bad.stderr
     trace = tmp_path / "t.jsonl"
     done = subprocess.run([*base, "--policy", str(lively_policy), "--shield", "cs-pibt", "--max-steps", "20",
                            "--trace", str(trace), "--json", str(tmp_path / "r.json")], capture_output=True, text=True)

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from dcc_core.policy.file import Policy
 from dcc_core.policy.per_agent import DCCPolicy
+from dcc_core.world.mapf import fov_neighbours
 
 
 def per_agent_step(policy: Policy | DCCPolicy | torch.jit.ScriptModule, obs: Tensor, last_act: Tensor,
@@ -27,10 +28,12 @@ def per_agent_step(policy: Policy | DCCPolicy | torch.jit.ScriptModule, obs: Ten
         raise ValueError(f"obs, last_act, positions and hidden must describe the same {num_agents} agents, got "
                          f"{list(obs.shape)}, {list(last_act.shape)}, {list(positions.shape)}, {list(hidden.shape)}")
     positions = positions.to(torch.long)
-    offsets, in_view = _fov_neighbours(positions, int(policy.fov_radius))
+    # The world's field of view (ids ascending, offsets neighbour - self), as each agent's node gets it.
+    in_view = [(torch.from_numpy(ids), torch.from_numpy(off))
+               for ids, off in fov_neighbours(positions.numpy(), int(policy.fov_radius))]
     with torch.inference_mode():  # the outputs below are built outside it: ordinary tensors
-        neighbours = [torch.nonzero(in_view[i]).flatten() for i in range(num_agents)]
-        proposals = [policy.propose(obs[i], last_act[i], offsets[i, neighbours[i]], hidden[i], comm_mode)
+        neighbours = [ids for ids, _ in in_view]
+        proposals = [policy.propose(obs[i], last_act[i], in_view[i][1], hidden[i], comm_mode)
                      for i in range(num_agents)]
         requested = [neighbours[i][proposals[i][1]].tolist() for i in range(num_agents)]
         requesters: list[list[int]] = [[] for _ in range(num_agents)]
@@ -53,13 +56,6 @@ def per_agent_step(policy: Policy | DCCPolicy | torch.jit.ScriptModule, obs: Ten
     pairs = [(i, j) for i in range(num_agents) for j in requested[i]]
     return (torch.tensor(actions, dtype=torch.long), torch.stack(qs),
             torch.tensor(pairs, dtype=torch.long).reshape(-1, 2), torch.stack(hidden_next))
-
-
-def _fov_neighbours(positions: Tensor, radius: int) -> tuple[Tensor, Tensor]:
-    offsets = positions.unsqueeze(0) - positions.unsqueeze(1)  # [i, j] = pos_j - pos_i
-    in_view = offsets.abs().amax(-1) <= radius
-    in_view.fill_diagonal_(False)
-    return offsets, in_view
 
 
 def _stack(vectors: list[Tensor], like: Tensor) -> Tensor:
