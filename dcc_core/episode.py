@@ -19,7 +19,7 @@ import numpy as np
 from dcc_core.data.trace import TraceStep
 from dcc_core.planning.shield import ShieldConfig
 from dcc_core.world.grid import ACTIONS
-from dcc_core.world.mapf import MAPFWorld
+from dcc_core.world.mapf import MAPFWorld, TaskSource
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,7 @@ class StepOutcome:
     requests: list[tuple[int, int]]  # (requester, requested), sorted
     collided: np.ndarray  # (n,) moves the world's rules undid
     done: bool  # every agent on its goal after the step
+    reached: np.ndarray | None = None  # lifelong: (n,) agents that reached their goal (and have their next one)
 
     @property
     def trace_step(self) -> TraceStep:
@@ -60,8 +61,9 @@ class Episode:
     """One episode's world and shield; :meth:`step` until :attr:`over`."""
 
     def __init__(self, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray, max_steps: int | None = None,
-                 shield: ShieldConfig | None = None) -> None:
-        self.world = MAPFWorld(grid, starts, goals, max_steps)
+                 shield: ShieldConfig | None = None, tasks: TaskSource | None = None) -> None:
+        # ``tasks``: lifelong MAPF, a new goal on arrival (dcc_core.world.tasks); the episode runs max_steps steps.
+        self.world = MAPFWorld(grid, starts, goals, max_steps, tasks=tasks)
         self.shield_config = shield if shield is not None and shield.name != "none" else None
         self.distributed = self.shield_config is not None and self.shield_config.name == "distributed"
         self.shield = (self.shield_config.make(self.world.grid, self.world.goals, self.world.goal_distances)
@@ -101,9 +103,12 @@ class Episode:
         result = world.step(actions)
         if shielded and result.collided.any():
             self.conflicts.add(t, positions, actions, result.collided)
+        if result.reached is not None and result.reached.any() and self.shield is not None:
+            self.shield.retarget(world.goals, world.goal_distances, result.reached)
         requests = sorted((int(i), int(j)) for i, j in requests)
         self.requests += len(requests)
-        return StepOutcome(t, positions, actions, proposed, result.rewards, requests, result.collided, result.done)
+        return StepOutcome(t, positions, actions, proposed, result.rewards, requests, result.collided, result.done,
+                           result.reached)
 
     @property
     def shield_changes(self) -> int:

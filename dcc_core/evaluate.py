@@ -49,7 +49,8 @@ from dcc_core.planning import expert
 from dcc_core.planning.shield import ShieldConfig, add_shield_arguments, shield_config
 from dcc_core.policy.protocol import COMM_MODES
 from dcc_core.world.grid import ACTIONS, STAY, UNREACHABLE
-from dcc_core.world.mapf import MAPFWorld, default_max_steps, fov_neighbours
+from dcc_core.world.mapf import MAPFWorld, TaskSource, default_max_steps, fov_neighbours
+from dcc_core.world.tasks import task_source
 
 BUILTIN_POLICIES = ("expert", "follow")
 FORMS = ("batched", "per-agent")
@@ -115,6 +116,41 @@ class ExpertPolicy:
         return self._actions[world.t], NO_REQUESTS
 
 
+class ReplanningExpertPolicy:
+    """Lifelong reference: LaCAM (``expert.solve``) from the current configuration whenever a goal changed,
+    executed step by step until the next change; no plan within the time limit: every agent stays."""
+
+    def __init__(self, time_limit_s: float, horizon: int = 256) -> None:
+        self.time_limit_s = time_limit_s
+        self.horizon = horizon
+        self.replans = 0
+        self.failed_replans = 0
+        self._goals: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
+        self._plan: np.ndarray | None = None
+        self._offset = 0
+
+    def reset(self, world: MAPFWorld) -> None:
+        self._goals = None
+        self.replans = self.failed_replans = 0
+
+    def act(self, world: MAPFWorld) -> tuple[np.ndarray, np.ndarray]:
+        on_plan = (self._plan is not None and self._offset < len(self._actions)
+                   and np.array_equal(self._plan[self._offset], world.positions))
+        if self._goals is None or not np.array_equal(self._goals, world.goals) or not on_plan:
+            self._goals = world.goals.copy()
+            self.replans += 1
+            plan = expert.solve(world.grid, world.positions, world.goals, self.horizon, self.time_limit_s)
+            if plan is None or len(plan) < 2:
+                self.failed_replans += 1
+                self._plan = self._actions = None
+                return np.full(world.num_agents, STAY, dtype=np.int64), NO_REQUESTS
+            self._plan, self._actions, self._offset = plan, expert.plan_actions(plan), 0
+        actions = self._actions[self._offset]
+        self._offset += 1
+        return actions.copy(), NO_REQUESTS
+
+
 class LearnedPolicy:
     """A TorchScript DCC policy, batched (``step_batched``) or per agent (propose/answer/decide)."""
 
@@ -162,6 +198,8 @@ class PolicySpec:
     form: str | None = None
     expert_time_limit_s: float = 10.0
     shield: ShieldConfig = ShieldConfig()  # learned policies only: their Q values are the preferences
+    tasks: str | None = None  # lifelong MAPF: "seeded" or a task file (dcc_core.world.tasks); None: one-shot
+    task_seed: int = 0
 
     @property
     def builtin(self) -> bool:
@@ -172,7 +210,8 @@ def make_policy(spec: PolicySpec) -> EpisodePolicy:
     if spec.name == "follow":
         return FollowPolicy()
     if spec.name == "expert":
-        return ExpertPolicy(spec.expert_time_limit_s)
+        limit = spec.expert_time_limit_s
+        return ReplanningExpertPolicy(limit) if spec.tasks else ExpertPolicy(limit)
     if not Path(spec.name).is_file():
         raise ValueError(
             f"unknown policy {spec.name!r}: not a file, nor a built-in policy ({', '.join(BUILTIN_POLICIES)})"
@@ -198,17 +237,19 @@ class CaseResult:
     local_plans: int = 0  # distributed: rescue plans agents made for their neighbourhood
     planned_agent_steps: int = 0  # distributed: agent-steps moved by such a plan
     dcc_messages: int = 0  # distributed: DCC's own messages (a request or decline per FOV pair, a reply per request)
+    goals_reached: tuple[int, ...] = ()  # lifelong: per agent
+    reached_log: tuple[tuple[int, int, tuple[int, int]], ...] = ()  # lifelong: (step, agent, goal) per goal reached
 
 
 def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndarray, goals: np.ndarray,
              record_trace: bool = False, max_steps: int | None = None,
-             shield: ShieldConfig | None = None) -> CaseResult:
+             shield: ShieldConfig | None = None, tasks: TaskSource | None = None) -> CaseResult:
     """Play one case until every agent is on its goal or the step limit (default: the paper's).
 
     With a shield, the policy's actions are its proposals: the shield turns them (through the policy's Q
     values, ``last_q``) into the applied ones, which the world's rules then never need to undo."""
     started = time.perf_counter()
-    episode = Episode(grid, starts, goals, max_steps, shield)
+    episode = Episode(grid, starts, goals, max_steps, shield, tasks)
     world = episode.world
     trace: list[TraceStep] | None = [] if record_trace else None
     try:
@@ -231,24 +272,32 @@ def run_case(policy: EpisodePolicy, case: int, grid: np.ndarray, starts: np.ndar
                       episode.shield_changes, episode.shield_rescued_steps,
                       sum(t.messages for t in traffic), sum(t.bytes for t in traffic),
                       tuple(t.rounds for t in traffic), episode.conflicts.count, getattr(guard, "local_plans", 0),
-                      getattr(guard, "planned_agent_steps", 0), dcc_messages)
+                      getattr(guard, "planned_agent_steps", 0), dcc_messages,
+                      tuple(world.goals_reached.tolist()) if tasks is not None else (), tuple(world.reached_log))
 
 
 # Each worker process builds its policy once (a TorchScript load is too slow to repeat per case).
 _worker_policy: EpisodePolicy | None = None
 _worker_shield: ShieldConfig | None = None
+_worker_tasks: TaskSource | None = None
 
 
 def _init_worker(spec: PolicySpec) -> None:
-    global _worker_policy, _worker_shield
+    global _worker_policy, _worker_shield, _worker_tasks
     _worker_policy = make_policy(spec)
     _worker_shield = spec.shield
+    _worker_tasks = make_tasks(spec)
+
+
+def make_tasks(spec: PolicySpec) -> TaskSource | None:
+    """The lifelong task source of ``spec`` (None: one-shot MAPF)."""
+    return None if spec.tasks is None else task_source(spec.tasks, spec.task_seed)
 
 
 def _run_task(task: tuple[int, int, np.ndarray, np.ndarray, np.ndarray, bool, int | None]) -> tuple[int, CaseResult]:
     set_index, *case_args = task
     assert _worker_policy is not None
-    return set_index, run_case(_worker_policy, *case_args, shield=_worker_shield)
+    return set_index, run_case(_worker_policy, *case_args, shield=_worker_shield, tasks=_worker_tasks)
 
 
 @dataclass(frozen=True)
@@ -303,9 +352,31 @@ def summarize(test_set: TestSet, results: Sequence[CaseResult], spec: PolicySpec
         "shield_rescue_steps": spec.shield.rescue_steps,
         "avg_shield_rescued_steps": float(np.mean([r.shield_rescued_steps for r in results])),
         **(_distributed_summary(results, spec.shield) if spec.shield.name == "distributed" else {}),
+        **(_lifelong_summary(results, spec, max_steps) if spec.tasks is not None else {}),
         "conflicts": int(sum(r.conflicts for r in results)),
         "per_case": [{"case": r.case, "success": r.success, "steps": r.steps, "requests": r.requests}
                      for r in results],
+    }
+
+
+def _lifelong_summary(results: Sequence[CaseResult], spec: PolicySpec, steps: int | None) -> dict:
+    """Lifelong MAPF: goals reached per step (all agents; per agent), per case and over the cases."""
+    per_case = [sum(r.goals_reached) / r.steps for r in results]
+    agents = max(len(results[0].goals_reached), 1) if results else 1
+    goals = sum(sum(r.goals_reached) for r in results)
+    return {
+        "lifelong": True,
+        "tasks": spec.tasks,
+        "task_seed": spec.task_seed,
+        "steps": steps,
+        "throughput": float(np.mean(per_case)),
+        "throughput_per_agent": float(np.mean(per_case)) / agents,
+        "goals_reached": int(goals),
+        "avg_goals_reached": goals / max(len(results), 1),
+        "requests_per_goal": sum(r.requests for r in results) / max(goals, 1),
+        "per_case_lifelong": [{"case": r.case, "goals_reached": sum(r.goals_reached), "throughput": t,
+                               "goals_reached_per_agent": list(r.goals_reached)} for r, t in zip(results, per_case,
+                                                                                                  strict=True)],
     }
 
 
@@ -329,6 +400,15 @@ def _distributed_summary(results: Sequence[CaseResult], shield: ShieldConfig) ->
 
 
 def markdown_table(records: Sequence[dict]) -> str:
+    if records and records[0].get("lifelong"):
+        lines = ["| test set | map | agents | cases | steps | throughput | goals reached | requests per goal |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for r in records:
+            rows, cols = r["map_shape"]
+            lines.append(f"| {Path(r['test_set']).name} | {cols}x{rows} | {r['num_agents']} | {r['cases']} "
+                         f"| {r['steps']} | {r['throughput']:.3f} | {r['goals_reached']} "
+                         f"| {r['requests_per_goal']:.2f} |")
+        return "\n".join(lines) + "\n"
     lines = ["| test set | map | agents | cases | success rate | avg steps | avg requests |",
              "|---|---|---|---|---|---|---|"]
     for r in records:
@@ -381,9 +461,10 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
     from tqdm import tqdm
 
     probe = make_policy(spec)  # fails fast (unknown name, bad file) before any worker starts
+    tasks = make_tasks(spec)
     comm_mode = "none" if spec.builtin else probe.comm_mode
     form = None if spec.builtin else probe.form
-    tasks = [(k, i, *case, trace is not None, max_steps) for k, s in enumerate(sets) for i, case in enumerate(s.cases)]
+    work = [(k, i, *case, trace is not None, max_steps) for k, s in enumerate(sets) for i, case in enumerate(s.cases)]
     writers = None
     if trace is not None:
         writers = []
@@ -392,16 +473,16 @@ def evaluate(spec: PolicySpec, sets: Sequence[TestSet], workers: int, trace: Pat
             path.write_text("")  # TraceWriter appends: start from an empty file
             writers.append(TraceWriter(path))
     results: list[list[CaseResult]] = [[] for _ in sets]
-    workers = max(1, min(workers, len(tasks)))
-    bar = tqdm(total=len(tasks), desc=f"dcc-eval {Path(spec.name).name}", unit="case", disable=not progress)
+    workers = max(1, min(workers, len(work)))
+    bar = tqdm(total=len(work), desc=f"dcc-eval {Path(spec.name).name}", unit="case", disable=not progress)
     pool = None
     try:
         if workers == 1:  # in this process, with the policy already built
-            outcomes = ((task[0], run_case(probe, *task[1:], shield=spec.shield)) for task in tasks)
+            outcomes = ((task[0], run_case(probe, *task[1:], shield=spec.shield, tasks=tasks)) for task in work)
         else:
             # spawn: workers start clean (no forked torch threads or locks from this process).
             pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (spec,))
-            outcomes = pool.imap(_run_task, tasks)  # in order, so traces come out case by case
+            outcomes = pool.imap(_run_task, work)  # in order, so traces come out case by case
         for set_index, result in outcomes:
             results[set_index].append(result)
             if writers is not None:
@@ -472,6 +553,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_shield_arguments(parser)
     parser.add_argument("--shield-message-loss", type=float, default=0.0,
                         help="distributed: drop this share of the shield's messages at random (seeded)")
+    parser.add_argument("--lifelong", action="store_true",
+                        help="lifelong MAPF: an agent on its goal gets its next one; each case runs --steps steps "
+                             "and reports throughput (goals reached per step)")
+    parser.add_argument("--steps", type=_positive_int, help="with --lifelong: the steps of each case")
+    parser.add_argument("--tasks", default="seeded",
+                        help="with --lifelong: 'seeded' (random free cells, default) or a task file "
+                             "({\"tasks\": [[[x, y], ...], ...]}, one goal list per agent)")
+    parser.add_argument("--task-seed", type=_non_negative_int, default=0, help="with --tasks seeded: the seed")
+    from dcc_core import pogema
+
+    pogema.add_arguments(parser)  # --pogema CONFIG.yaml [--maps N]: a POGEMA benchmark config
     return parser
 
 
@@ -505,7 +597,23 @@ def main(argv: list[str] | None = None) -> int:
         shield = shield_config(args, message_loss=args.shield_message_loss)
     except ValueError as err:
         parser.error(str(err))
-    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit, shield)
+    if args.pogema is not None:
+        if args.test_set is not None or args.map is not None or args.lifelong:
+            parser.error("--pogema runs a POGEMA config (lifelong if its on_target is restart): no --test-set, "
+                         "--map or --lifelong")
+        from dcc_core import pogema
+
+        return pogema.run_cli(args, shield)
+    if args.maps is not None:
+        parser.error("--maps goes with --pogema")
+    if args.lifelong != (args.steps is not None):
+        parser.error("--lifelong needs --steps N (and --steps goes with --lifelong)")
+    if args.lifelong and args.max_steps is not None:
+        parser.error("--lifelong runs --steps steps: no --max-steps")
+    spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit, shield,
+                      args.tasks if args.lifelong else None, args.task_seed)
+    if args.lifelong:
+        args.max_steps = args.steps
     if spec.builtin and (args.comm_mode or args.form or args.shield != "none"):
         parser.error(f"--comm-mode, --form and --shield apply to learned policies, not to the built-in {spec.name!r}")
     if (args.test_set is None) == (args.map is None):

@@ -282,6 +282,16 @@ class ShieldMemory:
         self._bits: tuple[bool, ...] = ()
         self.on_goal = False
 
+    def retarget(self) -> None:
+        """A new goal (lifelong): the priority goes back to the fraction at the next observation (PIBT's reset on
+        reaching a goal); the distance, measured from the old goal's channels, restarts at 0 with its history;
+        a plan for the old goal ends."""
+        self.priority = self.fraction - 1.0  # ``observe`` adds 1 off the goal
+        self.distance = self.best = self.stuck = 0
+        self.history.clear()
+        self.plan.clear()
+        self._cell = None  # the next observation's move is not compared with the old goal's channels
+
     def observe(self, cell: Cell, goal: Cell, fov: np.ndarray) -> None:
         """Take this step's observation (call once per step, before ``view``)."""
         self.on_goal = cell == goal
@@ -859,6 +869,12 @@ class DistributedShield:
     @property
     def planned_agent_steps(self) -> int:
         return sum(m.planned_steps for m in self.memories)
+
+    def retarget(self, goals: np.ndarray, dist: np.ndarray | None, changed: np.ndarray) -> None:
+        """Lifelong: the agents in ``changed`` have new goals; their memories restart (``ShieldMemory.retarget``)."""
+        self.goals = np.asarray(goals, dtype=np.int64).copy()
+        for i in np.flatnonzero(changed).tolist():
+            self.memories[i].retarget()
 
     def __call__(self, positions: np.ndarray, q_values: np.ndarray, proposed: np.ndarray | None = None,
                  pinned: np.ndarray | None = None, fov: np.ndarray | None = None) -> np.ndarray:

@@ -303,6 +303,25 @@ class CSPIBTShield:
         return actions
 
 
+    def retarget(self, goals: np.ndarray, dist: np.ndarray, changed: np.ndarray) -> None:
+        """Lifelong: the agents in ``changed`` have new goals (``dist`` their distance maps). Their priority goes
+        back to its fraction (PIBT's reset on reaching a goal); their stall and rescue history restarts, since
+        distances to another goal do not compare; a rescue under way (planned for the old goals) ends."""
+        self.goals = np.asarray(goals, dtype=np.int64).copy()
+        width = self.inst.width
+        for i in np.flatnonzero(changed).tolist():
+            self.inst.goals[i] = int(self.goals[i, 0] * width + self.goals[i, 1])
+            self.inst.dist[i] = np.asarray(dist[i]).ravel().tolist()
+            if self.priorities is not None:
+                self.priorities[i] = self.priorities[i] - int(self.priorities[i]) - 1.0  # the next step adds 1
+        never = np.iinfo(np.int64).max
+        for past in self.history:
+            past[changed] = never  # "no closer than stall_steps ago" cannot hold against another goal
+        if self._best is not None:
+            self._best[changed] = never
+            self._stuck[changed] = 0
+        self._plan = None
+
     def _rescue(self, positions: np.ndarray, dist: np.ndarray, pinned: np.ndarray) -> np.ndarray | None:
         """This step's actions from a rescue plan, or None to shield the agents' own preferences."""
         if self._best is None:

@@ -11,6 +11,7 @@ simulator or a real-robot pose source can drive the same rules without a ``MAPFW
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -61,6 +62,16 @@ def binary_grid(values: object, what: str = "map") -> np.ndarray:
     return array.astype(np.int64)
 
 
+class TaskSource(Protocol):
+    """Where a lifelong agent's next goal comes from (``dcc_core.world.tasks``)."""
+
+    def start(self, world: MAPFWorld) -> None:
+        """Called once the world is built (its grid, starts and first goals are set)."""
+
+    def next_goal(self, world: MAPFWorld, agent: int, goals: np.ndarray) -> np.ndarray:
+        """The next goal (2,) of ``agent``, which stands on its goal; ``goals``: every agent's current goal."""
+
+
 @dataclass(frozen=True)
 class Rewards:
     """Reward table of DHC/DCC. ``finish`` replaces every agent's reward on the finishing step."""
@@ -77,6 +88,7 @@ class StepResult:
     rewards: np.ndarray  # float32 (n,)
     done: bool  # all agents stand on their goals after this step
     collided: np.ndarray  # bool (n,): the agent's move was undone
+    reached: np.ndarray | None = None  # lifelong: bool (n,), the agent reached its goal (and has its next one)
 
 
 def resolve_moves(
@@ -214,6 +226,7 @@ class MAPFWorld:
         goals: np.ndarray,
         max_steps: int | None = None,
         rewards: Rewards | None = None,
+        tasks: TaskSource | None = None,
     ) -> None:
         grid = binary_grid(grid)  # a cast alone would turn 0.5 into a free cell
         starts = np.asarray(starts, dtype=np.int64)
@@ -231,14 +244,19 @@ class MAPFWorld:
         self.num_agents = len(starts)
         self.last_actions = np.full(self.num_agents, -1, dtype=np.int64)
         self.t = 0
-        self.done = bool(self.on_goal().all())
+        # Lifelong MAPF: an agent on its goal gets its next one from ``tasks`` for the next step; never done.
+        self.tasks = tasks
+        self.goals_reached = np.zeros(self.num_agents, dtype=np.int64)  # per agent, lifelong
+        self.reached_log: list[tuple[int, int, tuple[int, int]]] = []  # lifelong: (step, agent, goal reached)
+        self.done = tasks is None and bool(self.on_goal().all())
 
         self.goal_distances = distance_maps(grid, goals)  # int32 (n, rows, cols)
         self._build_static_channels()
+        if tasks is not None:
+            tasks.start(self)
 
-    def _build_static_channels(self) -> None:
-        rows, cols = self.grid.shape
-        dist = self.goal_distances
+    def _packed_channels(self, dist: np.ndarray) -> np.ndarray:
+        """Obstacle and heuristic bits per cell for the goals whose distance maps are ``dist`` (k, rows, cols)."""
         # Padding with UNREACHABLE makes off-map neighbours never "lower the distance".
         padded_dist = np.pad(dist, ((0, 0), (1, 1), (1, 1)), constant_values=UNREACHABLE)
         neighbour_dist = (
@@ -248,10 +266,15 @@ class MAPFWorld:
             padded_dist[:, 1:-1, 2:],  # right (y + 1)
         )
         free = self.grid == 0
-        packed = np.where(free, np.uint8(0), _OBSTACLE_BIT)[None].repeat(self.num_agents, axis=0)
+        packed = np.where(free, np.uint8(0), _OBSTACLE_BIT)[None].repeat(len(dist), axis=0)
         for direction, nd in enumerate(neighbour_dist):
             lowers = (nd < dist) & free
             packed |= lowers.astype(np.uint8) << np.uint8(_HEURISTIC_SHIFT + direction)
+        return packed
+
+    def _build_static_channels(self) -> None:
+        rows, cols = self.grid.shape
+        packed = self._packed_channels(self.goal_distances)
         # Off-map cells are 0 in every channel (the obstacle channel included), hence zero padding.
         r = FOV_RADIUS
         self._static = np.pad(packed, ((0, 0), (r, r), (r, r)))
@@ -301,10 +324,49 @@ class MAPFWorld:
         self.positions = new_positions
         self.last_actions = actions.copy()
         self.t += 1
+        if self.tasks is not None:
+            return StepResult(rewards=rewards, done=False, collided=collided, reached=self._next_tasks())
         self.done = bool(self.on_goal().all())
         if self.done:
             rewards[:] = table.finish
         return StepResult(rewards=rewards, done=self.done, collided=collided)
+
+    def _next_tasks(self) -> np.ndarray:
+        """Lifelong: count the agents on their goals and hand each its next goal (seen from the next step on)."""
+        assert self.tasks is not None
+        reached = self.on_goal()
+        if not reached.any():
+            return reached
+        goals = self.goals.copy()
+        for i in np.flatnonzero(reached).tolist():
+            self.reached_log.append((self.t, i, (int(goals[i, 0]), int(goals[i, 1]))))
+            goals[i] = self.tasks.next_goal(self, i, goals)
+        self.goals_reached += reached
+        self.set_goals(goals)
+        return reached
+
+    @property
+    def throughput(self) -> float:
+        """Lifelong: goals reached per step, all agents together."""
+        return float(self.goals_reached.sum()) / max(self.t, 1)
+
+    def set_goals(self, goals: np.ndarray) -> np.ndarray:
+        """Give agents new goals (lifelong); distances and heuristic channels follow. Returns the changed mask."""
+        goals = np.asarray(goals, dtype=np.int64)
+        if goals.shape != self.goals.shape:
+            raise ValueError(f"goals must have shape {self.goals.shape}, got {goals.shape}")
+        problem = instance_problem(self.grid, self.positions, goals, all_cells_distinct=False)
+        if problem is not None:
+            raise ValueError(f"invalid goals: {problem.replace('start', 'position')}")
+        changed = (goals != self.goals).any(axis=1)
+        if changed.any():
+            idx = np.flatnonzero(changed)
+            self.goals = goals.copy()
+            self.goal_distances[idx] = distance_maps(self.grid, goals[idx])
+            r = FOV_RADIUS
+            # In place: the sliding windows of ``observe`` are views of ``_static``.
+            self._static[idx, r:-r, r:-r] = self._packed_channels(self.goal_distances[idx])
+        return changed
 
     def set_positions(self, positions: np.ndarray) -> None:
         """Overwrite the positions (external pose source); they must be distinct free cells on the map."""
@@ -315,4 +377,4 @@ class MAPFWorld:
         if problem is not None:
             raise ValueError(f"invalid positions: {problem.replace('start', 'position')}")
         self.positions = positions.copy()
-        self.done = bool(self.on_goal().all())
+        self.done = self.tasks is None and bool(self.on_goal().all())
