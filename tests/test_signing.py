@@ -96,3 +96,38 @@ def test_the_launch_paths_messages_are_signed(lively_policy: Path, ros_env: dict
     assert counts["valid_under_other_key"] == 0
     trace = [json.loads(ln) for ln in (tmp_path / "trace.jsonl").read_text().splitlines()]
     assert len(trace) == steps, "the simulator took the agents' signed actions every step"
+
+
+def test_without_the_key_a_signed_message_is_not_genuine() -> None:
+    from dcc_ros import wire
+
+    tag = b"\x01" * 16
+    assert not wire.mac_ok(None, b"payload", tag), "a node without the key cannot accept a signed message"
+    assert wire.mac_ok(None, b"payload", b""), "unsigned traffic in an unsigned (--no-auth) swarm"
+
+
+@pytest.mark.ros
+def test_an_agent_without_the_key_drops_signed_traffic_and_says_why_once(lively_policy: Path,
+                                                                         ros_env: dict[str, str],
+                                                                         tmp_path: Path) -> None:
+    signed = dict(ros_env, **{SWARM_KEY_ENV: "cd" * 16})
+    keyless = {k: v for k, v in ros_env.items() if k not in (SWARM_KEY_ENV, SWARM_KEY_FILE_ENV)}
+    py = str(BIN / "python")
+    agent = subprocess.Popen([py, "-m", "dcc_ros.agent_node", "--ros-args", "-p", "agent_ids:=0-1",
+                              "-p", "num_agents:=2", "-p", f"policy:={lively_policy}"], env=keyless,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        sim = subprocess.run([py, "-m", "dcc_ros.sim_node", "--ros-args", "-p", "num_agents:=2", "-p", "map_size:=8",
+                              "-p", "max_steps:=4", "-p", "step_deadline_s:=0.5", "-p", "lost_after_steps:=100",
+                              "-p", f"trace_path:={tmp_path / 'trace.jsonl'}"], env=signed, capture_output=True,
+                             text=True, timeout=180)
+        assert sim.returncode == 0, sim.stderr[-2000:]
+    finally:
+        agent.send_signal(2)
+        log, _ = agent.communicate(timeout=30)
+    trace = [json.loads(ln) for ln in (tmp_path / "trace.jsonl").read_text().splitlines()]
+    assert len(trace) == 4 and all(a == 4 for rec in trace for a in rec["actions"]), "no agent acted on them"
+    why = [ln for ln in log.splitlines() if "observation-signed-but-this-node-has-no-swarm-key" in ln]
+    # Each of the two agents drops every observation and says so once; the exit line counts them.
+    assert sum("dropping" in ln for ln in why) == 2, log[-3000:]
+    assert all("'observation-signed-but-this-node-has-no-swarm-key': 4" in ln for ln in why if "dropped {" in ln)

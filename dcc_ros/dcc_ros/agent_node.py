@@ -55,7 +55,7 @@ from dcc_core.world.grid import NUM_ACTIONS
 
 from . import wire
 from .agent_ids import parse_agent_ids
-from .auth import swarm_key
+from .auth import bad_mac_kind, swarm_key
 from .codec import MESSAGE_SIZE, AgentObservation
 from .drops import DropCounter
 from .geometry import cell_center
@@ -323,7 +323,7 @@ class AgentNode(Node):
             self.drops.drop("observation-for-other-agent", f"agent_id {msg.agent_id}")
             return
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
-            self.drops.drop("observation-bad-mac", f"episode {msg.episode_id} step {msg.step}")
+            self.drops.drop(bad_mac_kind("observation", self.key), f"episode {msg.episode_id} step {msg.step}")
             return
         try:
             obs = msg.observation()
@@ -389,7 +389,7 @@ class AgentNode(Node):
     def _admit(self, msg: ProtocolMessage, kind: str) -> StepWork | None:
         """The current step's work if `msg` belongs to it; buffers early messages; drops the rest."""
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
-            self.drops.drop(f"{kind}-bad-mac", f"claims sender {msg.sender_id}, episode {msg.episode_id}")
+            self.drops.drop(bad_mac_kind(kind, self.key), f"claims sender {msg.sender_id}, episode {msg.episode_id}")
             return None
         if msg.receiver_id != self.agent_id:
             self.drops.drop(f"{kind}-wrong-receiver", f"receiver {msg.receiver_id}")
@@ -609,7 +609,8 @@ class AgentNode(Node):
 
     def on_shield(self, msg: wire.WireShield) -> None:
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
-            self.drops.drop("shield-bad-mac", f"claims sender {msg.sender_id}, episode {msg.episode_id}")
+            self.drops.drop(bad_mac_kind("shield", self.key),
+                            f"claims sender {msg.sender_id}, episode {msg.episode_id}")
             return
         if msg.receiver_id != self.agent_id:
             self.drops.drop("shield-wrong-receiver", f"receiver {msg.receiver_id}")

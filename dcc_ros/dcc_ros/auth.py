@@ -9,25 +9,26 @@ import struct
 
 import numpy as np
 
+from .keys import SWARM_KEY_ENV, SWARM_KEY_FILE_ENV, key_from_env
+
+__all__ = ["SWARM_KEY_ENV", "SWARM_KEY_FILE_ENV", "bad_mac_kind", "sign", "swarm_key", "verify"]
+
 # Without DDS security (SROS2), nothing binds a message to the process that published it. The swarm
 # therefore signs every protocol message with an HMAC under a key shared by its members (DCC_SWARM_KEY,
 # hex; dcc-swarm makes a fresh one per run): software on the same network without the key cannot
 # inject, spoof or alter messages. It does not stop a member from impersonating another; SROS2 does.
-SWARM_KEY_ENV = "DCC_SWARM_KEY"
 MAC_SIZE = 16
 
 
 def swarm_key() -> bytes | None:
-    text = os.environ.get(SWARM_KEY_ENV, "")
-    if not text:
-        return None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise ValueError(f"{SWARM_KEY_ENV} must be a hex string") from None
-    if len(key) < 16:
-        raise ValueError(f"{SWARM_KEY_ENV} must hold at least 16 bytes (32 hex digits)")
-    return key
+    """This process's key: DCC_SWARM_KEY (hex), else the file DCC_SWARM_KEY_FILE names (mode 0600), else None."""
+    return key_from_env(os.environ)
+
+
+def bad_mac_kind(kind: str, key: bytes | None) -> str:
+    """The drop kind of a message whose tag failed: a node without the key drops every signed message, and its
+    one log line of that kind says so (it was started without the swarm's key, not attacked)."""
+    return f"{kind}-bad-mac" if key is not None else f"{kind}-signed-but-this-node-has-no-swarm-key"
 
 
 def _fields(kind: str, msg) -> bytes:  # noqa: ANN001 - any of the four protocol messages
@@ -62,9 +63,9 @@ def sign(key: bytes | None, kind: str, msg) -> None:  # noqa: ANN001
 
 
 def verify(key: bytes | None, kind: str, msg) -> bool:  # noqa: ANN001
-    """True when authentication is off, or the MAC matches."""
+    """True when authentication is off and the message unsigned, or the MAC matches."""
     if key is None:
-        return True
+        return not bytes(msg.mac)
     try:
         expected = hmac.digest(key, _fields(kind, msg), "sha256")[:MAC_SIZE]
     except (struct.error, ValueError, TypeError):

@@ -25,7 +25,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
 from . import wire
-from .auth import swarm_key
+from .auth import bad_mac_kind, swarm_key
 from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
 from .runtime import run_node
@@ -166,7 +166,7 @@ class MonitorNode(Node):
     def _genuine(self, kind: str, msg) -> bool:  # noqa: ANN001
         """Signed by a swarm member and not a repeated delivery."""
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
-            self.rejected[f"{kind}-bad-mac"] += 1
+            self.rejected[bad_mac_kind(kind, self.key)] += 1
             return False
         if msg.episode_id in self.closed_episodes:
             self.rejected[f"{kind}-after-its-episode-closed"] += 1

@@ -36,7 +36,7 @@ from dcc_core.world.grid import NUM_ACTIONS, STAY
 from dcc_core.world.mapf import MAPFWorld, fov_neighbours
 
 from . import wire
-from .auth import swarm_key
+from .auth import bad_mac_kind, swarm_key
 from .drops import DropCounter
 from .geometry import cell_center
 from .instance_source import load_instance
@@ -277,7 +277,7 @@ class SimNode(Node):
             self.drops.drop("malformed-action", f"on agent {agent}'s topic: {err}")
             return
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
-            self.drops.drop("action-bad-mac", f"on agent {agent}'s topic")
+            self.drops.drop(bad_mac_kind("action", self.key), f"on agent {agent}'s topic")
             return
         if msg.agent_id != agent:
             self.drops.drop("action-spoofed-agent", f"agent {msg.agent_id} on agent {agent}'s topic")

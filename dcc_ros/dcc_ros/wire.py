@@ -60,9 +60,10 @@ def sign_fields(key: bytes | None, signed: bytes) -> bytes:
 
 
 def mac_ok(key: bytes | None, signed: bytes, mac: bytes) -> bool:
-    """True when authentication is off, or `mac` is the tag of `signed` under `key`."""
+    """True when `mac` is the tag of `signed` under `key`, or when authentication is off and the message unsigned:
+    a node without the key cannot tell a signed message genuine, so it drops it."""
     if key is None:
-        return True
+        return not mac
     return hmac.compare_digest(mac, hmac.digest(key, signed, "sha256")[:MAC_SIZE])
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import shutil
 import signal
 import sys
@@ -26,7 +25,7 @@ from pathlib import Path
 
 from dcc_core.planning.shield import add_shield_arguments, shield_config
 from dcc_core.policy.protocol import COMM_MODES
-from dcc_ros.auth import SWARM_KEY_ENV
+from dcc_ros.keys import launch_key_env
 from dcc_ros.params import AGENTS, MONITOR, SIM, load_defaults
 from dcc_ros.progress import PROGRESS_MODES
 from dcc_ros.runtime import EXECUTORS
@@ -96,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="distributed: bounded wait of each shield round, seconds")
     ap.add_argument("--no-auth", action="store_true",
                     help="do not sign protocol messages (by default each run gets a fresh swarm key)")
+    ap.add_argument("--swarm-key-file", default="", metavar="PATH",
+                    help="sign with the key in this file (hex, mode 0600; the nodes read it, it stays out of their "
+                         "environment): one key for several hosts")
     ap.add_argument("--executor", choices=list(EXECUTORS), default=sim["executor"],
                     help="rclpy executor of every node (events: the C++ EventsExecutor, cheaper per callback)")
     ap.add_argument("--shared-weights", action=argparse.BooleanOptionalAction, default=True,
@@ -202,10 +204,17 @@ def run(args: argparse.Namespace) -> int:
         # The discovery server reads no profile from the environment: it takes its own, in the participants'
         # file, by flag (above all its socket buffers: it receives every participant's announcements).
         server_argv += ["-x", f"{SERVER_PROFILE}@{env[PROFILES_ENV]}"]
-    if args.no_auth:
-        env.pop(SWARM_KEY_ENV, None)
-    elif not env.get(SWARM_KEY_ENV):
-        env[SWARM_KEY_ENV] = secrets.token_hex(16)  # children inherit it; it is never written to disk
+    # A fresh key unless one is given (children inherit it; it is never written to disk), or a key file's path.
+    try:
+        key_env = launch_key_env(env, args.no_auth, args.swarm_key_file)
+    except ValueError as err:
+        print(f"dcc-swarm: {err}", file=sys.stderr)
+        return 2
+    for name, value in key_env.items():
+        if value is None:
+            env.pop(name, None)
+        else:
+            env[name] = value
     launcher = Launcher(args)
 
     def on_signal(signum: int, _frame: object) -> None:
