@@ -79,7 +79,7 @@ def _config(tmp_val: bool = True, **overrides) -> ImitationConfig:
         lr_warmup_updates=3, total_updates=4, log_interval_s=1e9, checkpoint_interval_s=1e9, premessage_weight=0.1,
         crowd_prob=0.5, crowd_min_size=8, crowd_max_size=9, crowd_min_agents=4, crowd_max_agents=8,
         shield=ShieldTeacherConfig(dataset_capacity=256, rescue_after=6, rescue_steps=3),
-        guard=GuardConfig(val_every=2 if tmp_val else 0, val_sets=VAL_8, val_cases=2, probe_windows=2,
+        guard=GuardConfig(val_every=2 if tmp_val else 0, val_sets=f"{VAL_8}:2", val_cases=50, probe_windows=2,
                           probe_every=1),
         curriculum=CurriculumConfig(start_agents=2, start_size=10, window=4))
     for key, value in overrides.items():
@@ -150,6 +150,7 @@ def test_a_short_run_validates_probes_and_resumes_with_its_history(tmp_path: Pat
     assert trainer.updates == 4
     history = [r["updates"] for r in trainer.guard.history]
     assert history == [0, 2]  # at the start, then every val_every updates
+    assert trainer.guard.history[0]["sets"]["40length_8agents_0.3density.pth.gz"]["cases"] == 2  # FILE:N
     assert trainer.guard.probes and 0.0 <= trainer.guard.last_flip <= 1.0
     assert trainer.shield_counts["labelled"] > 0
     assert (tmp_path / "ckpt_00002.pt").is_file() and (tmp_path / "compact.pt").is_file()
@@ -171,6 +172,7 @@ def test_a_short_run_validates_probes_and_resumes_with_its_history(tmp_path: Pat
     (["--crowd-prob", "0.5", "--crowd-min-size", "30", "--crowd-max-size", "20"],
      "--crowd-max-size must be >= --crowd-min-size (30), got 20"),
     (["--guard-lr-cut", "2"], "--guard-lr-cut must be within [0, 1], got 2.0"),
+    (["--guard-val-every", "10", "--guard-val-sets", f"{VAL_8}:ten"], "must give FILE or FILE:N with a whole N"),
 ])
 def test_bad_values_are_refused_in_one_line(flags, message, tmp_path, capfd):
     assert main(["imitation", "--runs-dir", str(tmp_path), "--teacher", "shield", *flags]) == 2

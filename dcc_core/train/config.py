@@ -91,7 +91,8 @@ class GuardConfig:
     """The guard rails of a run (``dcc_core.train.guard``): validation with rollback, and a probe of flips."""
 
     val_every: int = 0  # > 0: validate every that many updates (and at the start); 0: no validation
-    # Comma-separated validation files; only data/validation is accepted, never the test sets.
+    # Comma-separated validation files, each FILE or FILE:N (its first N cases); only data/validation is accepted,
+    # never the test sets. A 64-agent case costs ~10x a 32-agent one (failures run all 256 steps).
     val_sets: str = ("data/validation/seed11/40length_32agents_0.3density.pth.gz,"
                      "data/validation/seed12/40length_64agents_0.3density.pth.gz")
     val_cases: int = 0  # first that many cases of each set; 0: all
@@ -277,10 +278,13 @@ def check(config: Any, prefix: str = "") -> None:
     _check_crowds(config)
     guard = getattr(config, "guard", None)
     if guard is not None and guard.val_every > 0:
-        for name in guard.val_sets.split(","):
+        for entry in guard.val_sets.split(","):
+            name, _, count = entry.partition(":")
             # Checkpoints are chosen on the validation sets only; the test sets are run once, for the shipped file.
             if "data/validation/" not in name.replace("\\", "/"):
                 raise ValueError(f"--guard-val-sets must name files under data/validation, got {name!r}")
+            if count and not count.isdigit():
+                raise ValueError(f"--guard-val-sets must give FILE or FILE:N with a whole N, got {entry!r}")
 
 
 def _check_crowds(config: Any) -> None:

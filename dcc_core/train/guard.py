@@ -208,18 +208,28 @@ class Guard:
         self.last_flip = float(state.get("last_flip", float("nan")))
 
 
+def parse_val_sets(config: GuardConfig) -> list[tuple[Path, int]]:
+    """``FILE`` or ``FILE:N`` entries of ``val_sets``: each file and how many of its first cases to run (0: all)."""
+    out = []
+    for entry in config.val_sets.split(","):
+        name, _, count = entry.partition(":")
+        if count and not count.isdigit():
+            raise ValueError(f"--guard-val-sets: the case count of {entry!r} must be a whole number")
+        out.append((Path(name), int(count) if count else config.val_cases))
+    return out
+
+
 def validation_evaluator(config: GuardConfig, comm_mode: str = "dcc") -> Evaluator:
     """``net -> {set file name: quick_eval result}`` over ``config.val_sets`` (first ``val_cases`` of each)."""
     from dcc_core.data import testsets
     from dcc_core.train.quick_eval import evaluate_net
 
     sets = []
-    for name in config.val_sets.split(","):
-        path = Path(name)
+    for path, count in parse_val_sets(config):
         if not path.is_file():
-            raise ValueError(f"--guard-val-sets: no such file {name}")
+            raise ValueError(f"--guard-val-sets: no such file {path}")
         cases = testsets.load(path)
-        sets.append((path.name, cases[:config.val_cases] if config.val_cases > 0 else cases))
+        sets.append((path.name, cases[:count] if count > 0 else cases))
 
     def evaluate(net: DCCNet) -> dict[str, dict[str, float]]:
         was_training = net.training

@@ -20,6 +20,7 @@ accuracy, a probe of flipped actions, and validation with rollback.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -279,6 +280,8 @@ class ShieldTeacherTrainer(ImitationTrainer):
         self.shield_collector.slots.clear()
         if "guard" in state:
             self.guard.load_state_dict(state["guard"])
+            if self.guard.best is not None and self.guard.best_state is None:  # a compact file at its best
+                self.guard.best_state = {"model": copy.deepcopy(self.net.state_dict())}
         self.shield_counts.update(state.get("shield_counts", {}))
         if "shield_dataset" in state:
             self.shield_dataset.load_state_dict(state["shield_dataset"])
@@ -289,6 +292,8 @@ class ShieldTeacherTrainer(ImitationTrainer):
         state = self.state_dict()
         compact = {k: state[k] for k in COMPACT_KEYS if k in state}
         compact["guard"] = self.guard.state_dict(with_optimizer=False)
+        if self.guard.best is not None and self.guard.best["updates"] == self.updates:
+            compact["guard"]["best_state"] = None  # the same weights as "model": stored once
         compact["shield_counts"] = state["shield_counts"]
         compact["compact"] = True
         save_atomic(compact, path)
