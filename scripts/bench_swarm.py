@@ -7,7 +7,7 @@ median / p95 wall time per step, start-up time until every peer is matched, memo
 in-process per-agent rollout (`dcc-eval --form per-agent`) of the same policy and instance as the
 baseline. CPU is compared per agent-step: the agent processes' CPU (sampled while the episode runs) against
 the in-process policy calls' CPU. The messaging floor replays each run's episode with agents that run no
-policy (`dcc_ros.floor`): the same protocol, messages, sizes and counts. Prints a markdown table and writes
+policy (`dcc_ros.bench.floor`): the same protocol, messages, sizes and counts. Prints a markdown table and writes
 it (and the JSON rows) next to --out.
 
     .venv/bin/python scripts/bench_swarm.py --agents 4 8 16 32 64 --modes dcc rr-n2 --max-steps 64
@@ -101,13 +101,15 @@ def run_swarm(policy: Path, test_set: Path, mode: str, max_steps: int, per_proce
               shared: str, qos: str, out: Path, env: dict[str, str], discovery: str = "auto",
               spawn: str = "fork", keep_trace: Path | None = None, episodes: int = 1,
               failed_logs: Path | None = None) -> dict:
-    """One dcc-swarm episode; `policy` may be a recorded trace (the messaging floor, `dcc_ros.floor`). The logs of
+    """One dcc-swarm episode; `policy` may be a recorded trace (the messaging floor, `dcc_ros.bench.floor`). The logs of
     a start that never matched are copied to a new folder in `failed_logs`."""
     cmd = [str(BIN / "dcc-swarm"), "--policy", str(policy), "--test-set", str(test_set), "--case", "0",
            "--comm-mode", mode, "--max-steps", str(max_steps), "--agents-per-process", str(per_process),
            "--executor", executor, "--shared-weights" if shared == "on" else "--no-shared-weights",
            "--discovery", discovery, "--spawn", spawn, "--episodes", str(episodes),
            "--out", str(out), "--quiet", "--start-timeout", "180"] + (["--best-effort"] if qos == "best-effort" else [])
+    if policy.suffix == ".jsonl":  # a recorded trace: agents that replay it
+        cmd += ["--agent-main", "dcc_ros.bench.floor"]
     for attempt in range(2):  # a start that never matched on the shared machine is tried once more
         try:
             return _run_swarm_once(cmd, out, env, keep_trace)
@@ -246,7 +248,7 @@ def main() -> int:
                     help="episodes per floor run (a floor episode is short: more of them for the CPU samples)")
     ap.add_argument("--no-floor", dest="floor", action="store_false",
                     help="skip the messaging floor (after each swarm run, the same episode replayed by agents "
-                         "without the policy: same messages, sizes and counts; dcc_ros.floor)")
+                         "without the policy: same messages, sizes and counts; dcc_ros.bench.floor)")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_swarm")
     args = ap.parse_args()
     if not args.policy.is_file():

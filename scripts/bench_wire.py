@@ -21,8 +21,7 @@ from dcc_msgs.msg import Action, Observation, Reply, Request
 from rclpy.serialization import deserialize_message, serialize_message
 
 from dcc_ros import wire
-from dcc_ros.auth import sign, verify
-from dcc_ros.codec import decode_observation, encode_observation, float_array, vector_of
+from dcc_ros.bench.rclpy_codec import decode_observation, encode_observation, float_array, sign, vector_of, verify
 
 KEY = bytes(range(32))
 

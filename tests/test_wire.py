@@ -17,9 +17,10 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from dcc_core.planning.distributed_shield import Commit, Intent, Kind, ShieldView, decode_payload, encode_payload
 from dcc_ros import wire
-from dcc_ros.auth import MAC_SIZE, _fields, sign, verify
-from dcc_ros.codec import decode_observation as decode_observation_msg
-from dcc_ros.codec import encode_observation as encode_observation_msg
+from dcc_ros.auth import MAC_SIZE
+from dcc_ros.bench.rclpy_codec import decode_observation as decode_observation_msg
+from dcc_ros.bench.rclpy_codec import encode_observation as encode_observation_msg
+from dcc_ros.bench.rclpy_codec import sign, signed_fields, verify
 
 KEY = bytes(range(32))
 PROCS = Path(__file__).parent / "ros_procs"
@@ -184,7 +185,7 @@ def test_decoders_read_what_rclpy_writes_and_cover_the_signed_fields() -> None:
         assert (d.episode_id, d.step, d.sender_id, d.receiver_id, d.requested, d.dx, d.dy) == (
             m.episode_id, m.step, m.sender_id, m.receiver_id, m.requested, m.dx, m.dy)
         assert d.message.tobytes() == np.asarray(m.message, np.float32).tobytes()
-        assert d.signed == _fields("request", m) and d.mac == bytes(m.mac)
+        assert d.signed == signed_fields("request", m) and d.mac == bytes(m.mac)
         assert wire.mac_ok(KEY if len(m.mac) else None, d.signed, d.mac)
     for m in replies():
         m.header.frame_id = "xy"
@@ -192,7 +193,7 @@ def test_decoders_read_what_rclpy_writes_and_cover_the_signed_fields() -> None:
         assert (d.episode_id, d.step, d.sender_id, d.receiver_id, d.dx, d.dy) == (
             m.episode_id, m.step, m.sender_id, m.receiver_id, m.dx, m.dy)
         assert d.message.tobytes() == np.asarray(m.message, np.float32).tobytes()
-        assert d.signed == _fields("reply", m) and d.mac == bytes(m.mac)
+        assert d.signed == signed_fields("reply", m) and d.mac == bytes(m.mac)
     for m in actions():
         m.header.frame_id = "map"
         d = wire.decode_action(serialize_message(m))
@@ -203,19 +204,19 @@ def test_decoders_read_what_rclpy_writes_and_cover_the_signed_fields() -> None:
         assert d.timed_out_ids.tolist() == list(m.timed_out_ids)
         assert (d.proposed_action, d.shield_messages, d.shield_bytes, d.shield_rounds) == (
             m.proposed_action, m.shield_messages, m.shield_bytes, m.shield_rounds)
-        assert d.signed == _fields("action", m) and d.mac == bytes(m.mac)
+        assert d.signed == signed_fields("action", m) and d.mac == bytes(m.mac)
     for m in shield_messages():
         m.header.frame_id = "abc"
         d = wire.decode_shield(serialize_message(m))
         assert (d.episode_id, d.step, d.sender_id, d.receiver_id, d.kind, d.round, d.data) == (
             m.episode_id, m.step, m.sender_id, m.receiver_id, m.kind, m.round, bytes(m.data))
-        assert d.signed == _fields("shield", m) and d.mac == bytes(m.mac)
+        assert d.signed == signed_fields("shield", m) and d.mac == bytes(m.mac)
         assert wire.mac_ok(KEY if len(m.mac) else None, d.signed, d.mac)
         assert decode_payload(d.kind, d.data) is not None
     for m, _ in observations():
         m.header.frame_id = "a"
         d = wire.decode_observation(serialize_message(m))
-        assert d.signed == _fields("observation", m) and d.mac == bytes(m.mac)
+        assert d.signed == signed_fields("observation", m) and d.mac == bytes(m.mac)
         ours, theirs = d.observation(), decode_observation_msg(m)
         for name in ("episode_id", "step", "agent_id", "cell", "goal", "previous_action", "lost_ids"):
             assert getattr(ours, name) == getattr(theirs, name)
@@ -278,7 +279,7 @@ def test_malformed_buffers_are_refused_where_rclpy_refuses_them() -> None:
             ours, theirs = _ours_decodes(bad, t), _rclpy_decodes(bad, t)
             assert not ours or theirs, (t.__name__, bad.hex())
             if ours:  # the same fields as rclpy reads
-                assert DECODERS[t](bad).signed == _fields(KIND[t], deserialize_message(bad, t))
+                assert DECODERS[t](bad).signed == signed_fields(KIND[t], deserialize_message(bad, t))
             elif theirs:  # stricter than rclpy only on a frame_id without its NUL, or a bool neither 0 nor 1
                 assert _stricter_than_rclpy(bad, t), bad.hex()
     assert not _ours_decodes(b"", Request) and not _ours_decodes(b"\x00\x01\x00\x00" + b"\xff" * 40, Reply)
@@ -354,3 +355,20 @@ def test_raw_bytes_cross_processes_and_junk_never_crashes_an_agent(venv_python: 
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_no_node_imports_the_benchmark_tools() -> None:
+    """`wire` is the nodes' one codec: the rclpy-object codec and the messaging floor (`dcc_ros.bench`) stay out of
+    every production module."""
+    import ast
+
+    package = Path(wire.__file__).parent
+    offenders = []
+    for path in package.rglob("*.py"):
+        if package / "bench" in path.parents:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [("." * node.level) + (node.module or "")] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [(path.name, n) for n in names if n.startswith(("dcc_ros.bench", ".bench"))]
+    assert not offenders

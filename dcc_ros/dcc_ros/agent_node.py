@@ -20,6 +20,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -56,7 +57,6 @@ from dcc_core.world.grid import NUM_ACTIONS
 from . import wire
 from .agent_ids import parse_agent_ids
 from .auth import bad_mac_kind, swarm_key
-from .codec import MESSAGE_SIZE, AgentObservation
 from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
@@ -73,6 +73,7 @@ from .topics import (
     request_topic,
     shield_topic,
 )
+from .wire import MESSAGE_SIZE, AgentObservation
 
 ProtocolMessage = wire.WireRequest | wire.WireReply
 
@@ -749,8 +750,11 @@ def load_agent_policy(path: str, shared_weights_dir: str = "", comm_mode: str = 
     return policy
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`."""
+def main(argv: list[str] | None = None,
+         make_policies: Callable[[str, list[int]], dict[int, object]] | None = None) -> int:
+    """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`.
+    ``make_policies`` (benchmarks: `dcc_ros.bench.floor`): each agent's policy from the `policy` parameter and the
+    ids, instead of the one policy file every agent shares."""
     rclpy.init(args=argv)
     host = rclpy.create_node("dcc_agent_host", start_parameter_services=False, enable_rosout=False)
     # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
@@ -770,15 +774,13 @@ def main(argv: list[str] | None = None) -> int:
         policy_path = str(g("policy").value)
         if not policy_path:
             raise ValueError("parameter 'policy' (path of the TorchScript policy file) is required")
-        replay = None
-        if policy_path.endswith(".jsonl"):  # a recorded trace: the messaging floor, no policy (dcc_ros.floor)
-            from .floor import replay_policies
-
-            policy = replay = replay_policies(policy_path, ids)
+        if make_policies is not None:
+            policies = make_policies(policy_path, ids)
         else:
             policy = load_agent_policy(policy_path, str(g("shared_weights_dir").value), str(g("comm_mode").value))
+            policies = dict.fromkeys(ids, policy)
         for i in ids:
-            node = AgentNode(i, replay[i] if replay else policy, config)
+            node = AgentNode(i, policies[i], config)
             nodes.append(node)
             executor.add_node(node)
         num_agents = int(g("num_agents").value)

@@ -11,21 +11,25 @@ The layout is what Fast DDS writes for these types (XCDR1, little endian): a 4-b
 the payload start; a string or sequence is a uint32 count followed by its elements (a string's count
 includes its NUL). Padding is zero here; Fast-CDR leaves whatever was in its buffer.
 
-The HMAC is computed over exactly the bytes `auth._fields` builds from a message object (the fields are
-sliced out of the CDR payload, where they lie as packed little-endian values), so a signed swarm verifies
-whichever side decodes with rclpy (the monitor, test tools) and whichever with this module.
+Every message carries an HMAC (`auth.MAC_SIZE` bytes of HMAC-SHA256 under the swarm key) of its `signed`
+bytes: the message's kind letter (O, Q, R, A, S) and its fields as packed little-endian values, sliced out of
+the CDR payload where they lie that way (each encoder and decoder below builds them). This module is the one
+description of that layout and of the Observation's content (`AgentObservation`, `checked_observation`).
 """
 
 from __future__ import annotations
 
 import hmac
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
-from .auth import MAC_SIZE
-from .codec import AgentObservation, checked_observation
+from dcc_core.policy.protocol import HIDDEN_SIZE
+from dcc_core.world.grid import FOV_RADIUS, OBS_SHAPE
+
+from .auth import MAC_SIZE, tag
 
 ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR_LE, XCDR1, no options: what Fast DDS writes on this platform
 _HEADER = struct.Struct("<iII")  # stamp.sec, stamp.nanosec, frame_id's length (1: the empty string)
@@ -40,10 +44,58 @@ _ACT_SHIELD = struct.Struct("<b3xIIH")  # proposed_action, shield_messages, shie
 _SHIELD = struct.Struct("<IIHHBB")  # episode_id, step, sender_id, receiver_id, kind, round (14 bytes)
 _MAC_SEQ = _U32.pack(MAC_SIZE)
 _NO_MAC = _U32.pack(0)
+MESSAGE_SIZE = HIDDEN_SIZE  # a message is one hidden-state vector
+FOV_LEN = int(np.prod(OBS_SHAPE))
 
 
 class WireError(ValueError):
     """A buffer that is not a well-formed message of the expected type."""
+
+
+@dataclass
+class AgentObservation:
+    """The decoded content of one Observation message."""
+
+    episode_id: int
+    step: int
+    agent_id: int
+    fov: np.ndarray  # (6, 9, 9) float32
+    cell: tuple[int, int]
+    goal: tuple[int, int]
+    previous_action: int
+    neighbor_ids: np.ndarray  # (k,) int64, ascending
+    neighbor_offsets: np.ndarray  # (k, 2) int64, neighbour - self
+    lost_ids: frozenset[int] = frozenset()  # agents declared lost: not waited for
+
+
+def checked_observation(episode_id: int, step: int, agent_id: int, fov: bytes, neighbor_ids: np.ndarray,
+                        neighbor_dx: np.ndarray, neighbor_dy: np.ndarray, cell: tuple[int, int],
+                        goal: tuple[int, int], previous_action: int, lost_ids: Iterable[int]) -> AgentObservation:
+    """An Observation's fields, validated and converted; raises ValueError naming the problem. Also the check of
+    `dcc_ros.bench.rclpy_codec`'s rclpy message path."""
+    fov_cells = np.frombuffer(fov, dtype=np.uint8)
+    if fov_cells.size != FOV_LEN:
+        raise ValueError(f"fov has {fov_cells.size} values, expected {FOV_LEN}")
+    if fov_cells.max(initial=0) > 1:
+        raise ValueError("fov holds values other than 0/1")
+    k = len(neighbor_ids)
+    if not (k == len(neighbor_dx) == len(neighbor_dy)):
+        raise ValueError("neighbor_ids/dx/dy lengths differ")
+    if k:
+        ids = np.asarray(neighbor_ids, dtype=np.int64)
+        offsets = np.stack([np.asarray(neighbor_dx), np.asarray(neighbor_dy)], axis=1).astype(np.int64)
+        if np.abs(offsets).max() > FOV_RADIUS:
+            raise ValueError("a neighbour offset lies outside the field of view")
+        if k > 1 and np.any(np.diff(ids) <= 0):
+            raise ValueError("neighbor_ids are not strictly ascending")
+    else:  # most agent-steps: nobody in view
+        ids, offsets = np.zeros(0, np.int64), np.zeros((0, 2), np.int64)
+    if not -1 <= previous_action <= 4:
+        raise ValueError(f"previous_action {previous_action} out of range")
+    return AgentObservation(
+        episode_id=episode_id, step=step, agent_id=agent_id, fov=fov_cells.reshape(OBS_SHAPE).astype(np.float32),
+        cell=cell, goal=goal, previous_action=previous_action, neighbor_ids=ids, neighbor_offsets=offsets,
+        lost_ids=frozenset(lost_ids))
 
 
 # --- encoding ----------------------------------------------------------------------------------------------
@@ -53,10 +105,10 @@ def header(sec: int, nanosec: int) -> bytes:
 
 
 def sign_fields(key: bytes | None, signed: bytes) -> bytes:
-    """The mac field's CDR (count and bytes) for `signed` (the bytes `auth._fields` covers); empty without a key."""
+    """The mac field's CDR (count and bytes) for `signed`; empty without a key."""
     if key is None:
         return _NO_MAC
-    return _MAC_SEQ + hmac.digest(key, signed, "sha256")[:MAC_SIZE]
+    return _MAC_SEQ + tag(key, signed)
 
 
 def mac_ok(key: bytes | None, signed: bytes, mac: bytes) -> bool:
@@ -64,7 +116,7 @@ def mac_ok(key: bytes | None, signed: bytes, mac: bytes) -> bool:
     a node without the key cannot tell a signed message genuine, so it drops it."""
     if key is None:
         return not mac
-    return hmac.compare_digest(mac, hmac.digest(key, signed, "sha256")[:MAC_SIZE])
+    return hmac.compare_digest(mac, tag(key, signed))
 
 
 def f32_bytes(values: np.ndarray) -> bytes:
@@ -122,7 +174,7 @@ def _seq(data: bytes, itemsize: int = 1) -> bytes:
 def encode_observation(head: bytes, key: bytes | None, episode_id: int, step: int, agent_id: int, fov: np.ndarray,
                        cell: np.ndarray, goal: np.ndarray, previous_action: int, neighbor_ids: np.ndarray,
                        neighbor_offsets: np.ndarray, lost_ids: list[int]) -> bytes:
-    """A dcc_msgs/Observation, the fields as `codec.encode_observation` fills them."""
+    """A dcc_msgs/Observation: fov as 0/1 bytes, neighbour ids ascending with their offsets (neighbour - self)."""
     ids_fields = _OBS_IDS.pack(episode_id, step, agent_id)
     fov_b = np.ascontiguousarray(fov, dtype=np.uint8).tobytes()
     cells = _OBS_CELLS.pack(int(cell[0]), int(cell[1]), int(goal[0]), int(goal[1]), previous_action)
@@ -279,7 +331,7 @@ def decode_action(data: bytes) -> WireAction:
 
 @dataclass(slots=True)
 class WireObservation:
-    """An Observation's raw parts; `observation()` checks and converts them as `codec.decode_observation`."""
+    """An Observation's raw parts; `observation()` checks and converts them (`checked_observation`)."""
 
     episode_id: int
     step: int
@@ -294,7 +346,7 @@ class WireObservation:
     mac: bytes
 
     def observation(self) -> AgentObservation:
-        """Validate and convert; raises ValueError naming the problem (the messages of `decode_observation`)."""
+        """Validate and convert; raises ValueError naming the problem."""
         cx, cy, gx, gy, previous = self.cells
         return checked_observation(self.episode_id, self.step, self.agent_id, self.fov, self.neighbor_ids,
                                    self.neighbor_dx, self.neighbor_dy, (cx, cy), (gx, gy), previous,

@@ -98,9 +98,8 @@ def run_agent(argv: list[str], env: dict[str, str], log_path: str, name: str) ->
     os.setpgrp()
     os.environ.clear()
     os.environ.update(env)  # ROS_DOMAIN_ID, discovery, the swarm key: read by rcl at init, after this
-    from .agent_node import main
-
-    sys.exit(main(argv))
+    # argv[0]: the module hosting the agents (dcc_agent's, or a benchmark's), as `python -m` would run it.
+    sys.exit(importlib.import_module(argv[0]).main(argv))
 
 
 _preload_from_env()

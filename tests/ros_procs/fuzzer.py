@@ -16,7 +16,7 @@ import numpy as np
 import rclpy
 from dcc_msgs.msg import Action, EpisodeStatus, Observation, Reply, Request
 
-from dcc_ros.codec import float_array
+from dcc_ros.bench.rclpy_codec import float_array
 from dcc_ros.qos import INBOX_QOS, LATCHED_QOS, WRITER_QOS
 from dcc_ros.topics import STATUS_TOPIC, action_topic, observation_topic, reply_topic, request_topic
 

@@ -17,9 +17,9 @@ from dcc_msgs.msg import Action, Observation, Reply, Request
 
 from dcc_ros import wire
 from dcc_ros.auth import swarm_key
-from dcc_ros.codec import FOV_LEN
 from dcc_ros.qos import INBOX_QOS, LATCHED_QOS, WRITER_QOS
 from dcc_ros.topics import action_topic, observation_topic, reply_topic, request_topic
+from dcc_ros.wire import FOV_LEN
 
 EPISODE, STEP, AGENT, PEER = 9001, 0, 1, 2
 OFFSET = (1, 0)  # the peer's cell minus agent 1's

@@ -12,7 +12,7 @@ from dcc_msgs.msg import Action, Observation, Reply, Request
 from msg_samples import differences, sample
 
 from dcc_ros import wire
-from dcc_ros.auth import _fields, sign, verify
+from dcc_ros.bench.rclpy_codec import sign, signed_fields, verify
 from dcc_ros.qos import WRITER_QOS
 from dcc_ros.topics import observation_topic, reply_topic, request_topic
 
@@ -102,7 +102,7 @@ def main(role: str, arg: str = "", timeout_s: float = 60.0) -> int:
             print(f"{'typed ok' if good else 'typed DIFF'} {n} {diff}")
         if n in raw:
             d = DECODE[n](raw[n])
-            good = d.signed == _fields(n.lower(), want) and wire.mac_ok(KEY, d.signed, d.mac)
+            good = d.signed == signed_fields(n.lower(), want) and wire.mac_ok(KEY, d.signed, d.mac)
             ok_raw += good
             print(f"{'raw ok' if good else 'raw DIFF'} {n}")
     print(f"OK typed {ok_typed}")

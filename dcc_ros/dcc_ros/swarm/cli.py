@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--spawn", choices=["fork", "exec"], default="fork",
                     help="fork: agent processes are forked from one parent that loaded torch and the policy once "
                          "(fast start, pages shared); exec: each agent process starts its own interpreter")
+    # Benchmarks only (scripts/bench_swarm.py: dcc_ros.bench.floor, agents replaying a recorded run): the module
+    # whose main hosts the agents, called as dcc_agent's is.
+    ap.add_argument("--agent-main", default="dcc_ros.agent_node", help=argparse.SUPPRESS)
     ap.add_argument("--quiet", action="store_true", help="no per-step line (as --progress none)")
     ap.add_argument("--progress", choices=PROGRESS_MODES, default="auto",
                     help="per-step display: one live line (bar), a line per step (lines); auto: bar on a terminal")

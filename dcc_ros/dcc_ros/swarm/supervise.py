@@ -149,7 +149,7 @@ class Launcher:
         for first in range(0, len(here), k):
             ids = here[first:first + k]
             name = f"dcc_agents_{ids[0]}" if len(ids) > 1 else f"dcc_agent_{ids[0]}"
-            argv = [py, "-m", "dcc_ros.agent_node", "--ros-args", "-r", f"__node:=dcc_agent_host_{ids[0]}",
+            argv = [py, "-m", self.args.agent_main, "--ros-args", "-r", f"__node:=dcc_agent_host_{ids[0]}",
                     "--params-file", str(files["agents"]), "-p", f"agent_ids:={','.join(map(str, ids))}"]
             self.children.append(Child(name, argv, logs / f"{name}.log", agent_ids=ids, zygote=zygote))
         if not self.args.no_sim:

@@ -1,20 +1,22 @@
 """The messaging floor: agents that replay a recorded run's decisions instead of running the policy.
 
-`dcc_agent` given a trace (`policy:=RUN/trace.jsonl`) instead of a policy file gives each agent a
-`ReplayPolicy`: `propose` requests exactly the neighbours the agent requested at that step of the recorded
-run and `decide` returns its recorded action, with zero vectors as messages. Run against the same
-instance, the swarm then moves as the recorded run did and exchanges the same messages, of the same sizes,
-through the same nodes; what it costs is the protocol's messaging alone, without the network.
+`python -m dcc_ros.bench.floor` is `dcc_agent` with a recorded run (`policy:=RUN/trace.jsonl`) in place of a
+policy file: each agent gets a `ReplayPolicy`, whose `propose` requests exactly the neighbours the agent
+requested at that step of the recorded run and whose `decide` returns its recorded action, with zero vectors
+as messages. Run against the same instance, the swarm then moves as the recorded run did and exchanges the
+same messages, of the same sizes, through the same nodes; what it costs is the protocol's messaging alone,
+without the network.
 """
 
 from __future__ import annotations
+
+import sys
 
 import torch
 
 from dcc_core.data.trace import read_trace
 from dcc_core.world.grid import NUM_ACTIONS
-
-from .codec import MESSAGE_SIZE
+from dcc_ros.wire import MESSAGE_SIZE
 
 
 class ReplayPolicy:
@@ -59,3 +61,18 @@ def replay_policies(trace_path: str, agent_ids: list[int]) -> dict[int, ReplayPo
     if not records:
         raise ValueError(f"trace {trace_path} holds no steps")
     return {i: ReplayPolicy(i, records) for i in agent_ids}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`dcc_agent` with replaying agents: `policy:=RUN/trace.jsonl` names the recorded run (`dcc-swarm
+    --agent-main dcc_ros.bench.floor --policy RUN/trace.jsonl ...` starts these instead of dcc_agent)."""
+    from dcc_core.policy import configure_determinism
+    from dcc_ros.agent_node import main as agent_main
+
+    configure_determinism(1)  # as a policy-running agent process is set up
+    torch.set_grad_enabled(False)
+    return agent_main(argv, replay_policies)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
