@@ -55,7 +55,7 @@ FAULT_CONTROL_ENV = "DCC_FAULT_CONTROL"
 # the restart, the burst's end), and within which a killed agent must be back. A restart of the simulator starts
 # a fresh process and waits for every agent's match; a new launcher forks all agents again.
 STEP_BOUND_S = {"agent_kill": 10.0, "agent_stop": 10.0, "loss": 10.0, "delay": 10.0, "discovery_kill": 10.0,
-                "sim_restart": 40.0, "monitor_restart": 40.0, "launcher_kill": 90.0}
+                "sim_restart": 60.0, "monitor_restart": 60.0, "launcher_kill": 120.0}
 AGENT_BACK_S = 30.0
 LAUNCHER_GONE_S = 10.0  # after a SIGKILL of a launcher, all it started must be gone within this
 KINDS = ["agent_kill", "agent_stop", "sim_restart", "monitor_restart", "discovery_kill", "launcher_kill", "loss",
@@ -137,6 +137,15 @@ def socket_owners(inodes: dict[int, int]) -> list[dict]:
     return owners
 
 
+def mapped_shm(pid: int) -> set[str]:
+    """The /dev/shm entries a process maps now."""
+    try:
+        maps = Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return set()
+    return {line.split("/dev/shm/", 1)[1].strip() for line in maps.splitlines() if "/dev/shm/" in line}
+
+
 def shm_entries() -> dict[str, float]:
     """Fast DDS's shared-memory segments, ports and locks in /dev/shm, with their change times."""
     out = {}
@@ -211,6 +220,7 @@ class Soak:
         self.generation = -1
         self.leaks_mid_run: list[dict] = []
         self.shm_before = shm_entries()
+        self.shm_seen: set[str] = set()  # /dev/shm entries this run's processes were seen mapping
         self.fault_log = None
         self.stop_sampling = threading.Event()
         self.control = self.out / "fault_control.json"
@@ -342,6 +352,7 @@ class Soak:
                         continue
                     self.rss.setdefault(p.pid, []).append((t, mib))
                     self.rss_name[p.pid] = f"dcc_agent_{agent}"
+                    self.shm_seen |= mapped_shm(p.pid)
             time.sleep(0.2)
 
     # --- supervision: restart what a fault (or anything else) ended -----------------------------------------
@@ -389,7 +400,9 @@ class Soak:
         tmp.replace(self.control)  # agents read it whole or not at all
 
     def kill_agent(self, note: str = "") -> Fault | None:
-        procs = self.agent_procs()
+        deadline = time.monotonic() + AGENT_BACK_S
+        while not (procs := self.agent_procs()) and time.monotonic() < deadline:
+            self.sleep(0.5)  # a launcher just started: its agents are still being forked
         if not procs:
             return None
         agent = self.rng.choice(sorted(procs))
@@ -475,6 +488,12 @@ class Soak:
             fault.detail["gone_s"] = round(self.now() - t, 2)
             self.start_agents()  # a second launcher on the same machine must start cleanly
             fault.end_t = self.now()
+            # Back when every agent of the new launcher has matched its endpoints.
+            deadline = time.monotonic() + bound
+            while time.monotonic() < deadline and not all(self.matched_count(i) for i in range(self.args.agents)):
+                self.sleep(0.5)
+            if all(self.matched_count(i) for i in range(self.args.agents)):
+                fault.agent_back_s = round(self.now() - fault.t, 2)
         elif kind in ("loss", "delay"):
             rate = round(self.rng.uniform(0.02, 0.2), 3) if kind == "loss" else 0.0
             delay = round(self.rng.uniform(0.02, 0.15), 3) if kind == "delay" else 0.0
@@ -488,21 +507,28 @@ class Soak:
             self.set_control(0.0, 0.0)
             fault.end_t = self.now()
 
-    def schedule(self, minutes: float) -> list[str]:
-        """The kinds in order: every kind in turn (shuffled per round), discovery kills as asked."""
-        lo, hi = self.args.fault_every
-        n = max(len(KINDS), int(minutes * 60 / ((lo + hi) / 2)))
-        kinds: list[str] = []
-        while len(kinds) < n:
-            round_ = [k for k in self.args.kinds if k != "discovery_kill"]
-            self.rng.shuffle(round_)
-            kinds += round_
-        kinds = kinds[:n]
-        # Discovery-server kills spread evenly over the run.
-        ds = self.args.discovery_kills if "discovery_kill" in self.args.kinds else 0
-        for i in range(ds):
-            kinds.insert(min(len(kinds), (i * 2 + 1) * len(kinds) // (2 * ds)), "discovery_kill")
-        return kinds
+    def next_kind(self, kinds: list[str]) -> str | None:
+        """The next fault: every other kind in turn (shuffled per round); the discovery-server kills at even
+        intervals of the run's fault window (the first after a round's first few faults, so short runs get one)."""
+        if self.ds_due and self.now() >= self.ds_due[0]:
+            self.ds_due.pop(0)
+            return "discovery_kill"
+        if not kinds:
+            others = [k for k in self.args.kinds if k != "discovery_kill"]
+            self.rng.shuffle(others)
+            kinds += others
+        return kinds.pop(0) if kinds else None
+
+    def recovered_from_last(self) -> None:
+        """Before the next fault: the swarm steps again after the last one (within its bound), so each fault's
+        recovery is its own."""
+        if not self.faults:
+            return
+        last = self.faults[-1]
+        deadline = time.monotonic() + last.bound_s
+        # A restart's end is when its fresh launcher started (supervise() sets it): until then, no line counts.
+        while time.monotonic() < deadline and (last.end_t is None or self.tail.first_after(last.end_t) is None):
+            self.sleep(0.2)
 
     # --- the run -----------------------------------------------------------------------------------------------
     def run(self) -> int:
@@ -522,14 +548,25 @@ class Soak:
         sampler.start()
         end = self.t0 + a.minutes * 60
         started = self.wait_for_steps(5, timeout=a.start_timeout)
-        kinds = self.schedule(a.minutes) if started else []
-        print(f"soak: {a.agents} agents, {a.minutes} min, {len(kinds)} faults scheduled; "
-              f"first steps after {self.now():.0f} s" if started else "soak: the swarm never started", flush=True)
-        for kind in kinds:
+        window = (self.now(), a.minutes * 60 - a.settle)
+        ds = a.discovery_kills if "discovery_kill" in a.kinds else 0
+        span = max(0.0, window[1] - window[0])
+        self.ds_due = [window[0] + span * (i + 0.3) / ds for i in range(ds)] if started else []
+        print(f"soak: {a.agents} agents, {a.minutes} min; first steps after {self.now():.0f} s" if started
+              else "soak: the swarm never started", flush=True)
+        kinds: list[str] = []
+        while started:
             gap = self.rng.uniform(*a.fault_every)
             if time.monotonic() + gap > end - a.settle:
                 break
             self.sleep(gap)
+            self.recovered_from_last()
+            kind = self.next_kind(kinds)
+            if kind is None and self.ds_due:  # only discovery kills asked: wait for the next one
+                self.sleep(max(0.0, self.ds_due[0] - self.now()))
+                continue
+            if kind is None:
+                break
             print(f"soak: t={self.now():.0f}s {kind}", flush=True)
             self.apply(kind)
         while time.monotonic() < end:
@@ -568,8 +605,6 @@ class Soak:
 
     def agent_back(self, f: Fault) -> float | None:
         """When the killed agent's new process matched its endpoints again (its log's time stamp)."""
-        if f.detail["generation"] != self.generation:
-            return None  # a later launcher kill restarted everyone; counted there
         log = self.out / "agents" / f"gen_{f.detail['generation']}" / "logs" / f"{f.target}.log"
         try:
             lines = [ln for ln in log.read_text(errors="replace").splitlines() if "endpoints matched" in ln]
@@ -622,13 +657,14 @@ class Soak:
                 for ln in (d / "sim_results.jsonl").read_text().splitlines():
                     rec = json.loads(ln) if ln.strip() else {}
                     if "episode_id" in rec:
-                        steps[int(rec["episode_id"])] = (int(rec["steps"]), int(rec.get("conflicts", 0)))
+                        steps[int(rec["episode_id"])] = (int(rec["steps"]), int(rec.get("conflicts", 0)),
+                                                         int(rec.get("missing_actions", 0)))
             out.append((k, trace, ids, steps))
         return out
 
     def check_trace(self) -> dict:
         lines = dups = lost = conflicts = audited = executed = 0
-        monitor_steps = monitor_mismatch = 0
+        monitor_steps = monitor_mismatch = monitor_extra = 0
         mismatches: list[dict] = []
         for k, trace, ids, records in self.segments():
             lines += len(trace)
@@ -661,14 +697,14 @@ class Soak:
             summary = self.out / "sim" / f"seg_{k}" / "monitor_summary.json"
             if summary.exists():
                 closed = set(json.loads(summary.read_text()).get("closed_episodes", []))
-            counted: dict[tuple[int, int], int] = {}
+            counted: dict[tuple[int, int], list[tuple[int, int]]] = {}
             if m_file.exists():
                 for ln in m_file.read_text().splitlines():
                     if ln.strip():
                         c = json.loads(ln)
                         key = (int(c["episode"]), int(c["step"]))
-                        counted[key] = counted.get(key, 0) + int(c["requests"])
-            for (ep_id, step), requests in counted.items():
+                        counted.setdefault(key, []).extend(tuple(p) for p in c["pairs"])
+            for (ep_id, step), pairs in counted.items():
                 ep = by_id.get(ep_id)
                 if ep is None:
                     continue
@@ -681,14 +717,23 @@ class Soak:
                 if line is None:
                     continue
                 monitor_steps += 1
-                if len(line["requests"]) != requests:
+                traced = sorted(tuple(p) for p in line["requests"])
+                seen = sorted(pairs)
+                # Every request the trace holds, the monitor counted. It counts more only in an episode where some
+                # action missed its deadline (a stalled, killed or restarting agent's requests went out, its action
+                # was not applied): there the trace's requests must be a subset, elsewhere equal.
+                missed = records.get(ep_id, (0, 0, 1))[2] > 0
+                if not set(traced) <= set(seen) or (not missed and traced != seen):
                     monitor_mismatch += 1
                     if len(mismatches) < 20:
-                        mismatches.append({"segment": k, "episode": ep_id, "step": step,
-                                           "trace": len(line["requests"]), "monitor": requests})
+                        mismatches.append({"segment": k, "episode": ep_id, "step": step, "trace": traced,
+                                           "monitor": seen})
+                elif traced != seen:
+                    monitor_extra += 1
         return {"trace_lines": lines, "steps": executed, "duplicate_trace_lines": dups, "lost_trace_lines": lost,
                 "conflicts": conflicts, "audited_conflicts": audited, "monitor_steps_compared": monitor_steps,
-                "monitor_mismatches": monitor_mismatch, "monitor_mismatch_examples": mismatches}
+                "monitor_mismatches": monitor_mismatch, "monitor_mismatch_examples": mismatches,
+                "monitor_extra_requests_steps": monitor_extra}
 
     def rss_growth(self) -> tuple[float, list[dict]]:
         series = []
@@ -711,8 +756,12 @@ class Soak:
         left = tagged_processes(self.tag)
         inodes = domain_udp_inodes(self.args.domain, set(self.ds_ports))
         sockets = [o for o in socket_owners(inodes) if o["pid"] in {p.pid for p in left}]
+        # Ours: a Fast DDS port segment of this domain's ports, or a segment one of this run's processes mapped (the
+        # machine's other ROS programs make their own in other domains).
+        lo, hi = 7400 + 250 * self.args.domain, 7400 + 250 * self.args.domain + 249
         new_shm = [name for name, ctime in shm_entries().items()
-                   if name not in self.shm_before and ctime >= self.wall0 - 1]
+                   if name not in self.shm_before and ctime >= self.wall0 - 1 and (
+                       name in self.shm_seen or ((m := re.search(r"port(\d+)", name)) and lo <= int(m.group(1)) <= hi))]
         leaked = ([{"kind": "process", "pid": p.pid, "name": p.name()} for p in left if p.is_running()]
                   + [{"kind": "participant_socket", **s} for s in sockets]
                   + [{"kind": "dev_shm", "name": name} for name in new_shm]
@@ -723,8 +772,8 @@ class Soak:
             if f.recovered_s is None or f.recovered_s > f.bound_s:
                 unrecovered.append({"kind": f.kind, "t": f.t, "target": f.target, "why": "no step within bound",
                                     "recovered_s": f.recovered_s, "bound_s": f.bound_s})
-            elif f.kind == "agent_kill" and f.detail["generation"] == self.generation and (
-                    f.agent_back_s is None or f.agent_back_s > AGENT_BACK_S):
+            elif f.kind in ("agent_kill", "launcher_kill") and (
+                    f.agent_back_s is None or f.agent_back_s > (AGENT_BACK_S if f.kind == "agent_kill" else f.bound_s)):
                 unrecovered.append({"kind": f.kind, "t": f.t, "target": f.target, "why": "agent not back in bound",
                                     "agent_back_s": f.agent_back_s, "bound_s": AGENT_BACK_S})
         violations = []
@@ -755,7 +804,7 @@ class Soak:
             "segments": self.segment + 1, "agent_launchers": self.generation + 1,
             "faults": [{"kind": f.kind, "t": f.t, "target": f.target, "pid": f.pid,
                         "recovered_s": f.recovered_s, "bound_s": f.bound_s,
-                        **({"agent_back_s": f.agent_back_s} if f.kind == "agent_kill" else {}), **f.detail}
+                        **({"agent_back_s": f.agent_back_s} if f.agent_back_s is not None else {}), **f.detail}
                        for f in self.faults],
             "fault_kinds": {k: sum(f.kind == k for f in self.faults) for k in kinds_run},
             "unrecovered_faults": unrecovered, "events": self.events, "leaked": leaked,

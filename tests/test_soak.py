@@ -1,0 +1,66 @@
+"""The soak runner in short: one swarm under every kind of fault, and the invariants it checks (scripts/soak.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from .conftest import BIN, ROOT
+
+pytestmark = pytest.mark.ros
+SOAK = ROOT / "scripts" / "soak.py"
+KINDS = {"agent_kill", "agent_stop", "sim_restart", "monitor_restart", "discovery_kill", "launcher_kill", "loss",
+         "delay"}
+
+
+def run_soak(policy: Path, out: Path, *extra: str, timeout: float) -> tuple[subprocess.CompletedProcess, dict]:
+    done = subprocess.run([str(BIN / "python"), str(SOAK), "--policy", str(policy), "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=timeout)
+    report = json.loads((out / "soak.json").read_text()) if (out / "soak.json").exists() else {}
+    return done, report
+
+
+def rejoined_while_server_down(report: dict) -> list[dict]:
+    return [f for f in report["faults"] if f["kind"] == "agent_kill" and "discovery_server" in f.get("note", "")]
+
+
+@pytest.mark.slow
+def test_short_soak_keeps_every_invariant_under_every_kind_of_fault(lively_policy: Path, tmp_path: Path) -> None:
+    out = tmp_path / "soak"
+    # About 3.5 minutes at 8 agent processes, a fault 3-6 s after the last one recovered: each kind at least once.
+    # RSS series this short say little about growth per hour: that invariant is left to long soaks (--rss-min-span).
+    done, report = run_soak(lively_policy, out, "--agents", "8", "--minutes", "3.5", "--seed", "5", "--fault-every",
+                            "3", "6", "--discovery-kills", "1", "--settle", "20", "--domain", "64", timeout=900)
+    assert done.returncode == 0, (done.stdout[-3000:], report.get("violations"))
+    assert report["ok"] and not report["violations"]
+    assert set(report["fault_kinds"]) == KINDS, report["fault_kinds"]
+    assert report["steps"] == report["trace_lines"] > 100
+    assert report["duplicate_trace_lines"] == report["lost_trace_lines"] == report["conflicts"] == 0
+    assert report["monitor_steps_compared"] > 0.5 * report["steps"] and report["monitor_mismatches"] == 0
+    assert report["unrecovered_faults"] == [] and report["leaked"] == []
+    assert report["segments"] >= 3, "every simulator and monitor restart started a fresh segment"
+    killed = [f for f in report["faults"] if f["kind"] == "launcher_kill"]
+    assert all(f["left_after_kill"] == [] and f["agent_back_s"] <= f["bound_s"] for f in killed), killed
+    assert all(f["recovered_s"] <= f["bound_s"] for f in report["faults"])
+    assert rejoined_while_server_down(report), "an agent was killed while a discovery server was down"
+    assert (out / "faults.jsonl").read_text().count("\n") == len(report["faults"])
+    assert (out / "soak.png").stat().st_size > 10_000
+
+
+def test_an_agent_killed_while_a_discovery_server_is_down_rejoins(lively_policy: Path, tmp_path: Path) -> None:
+    """No single point of failure in discovery: every participant is a client of two servers; one is killed, then
+    an agent, whose respawn must find the swarm through the other server; then the server comes back."""
+    done, report = run_soak(lively_policy, tmp_path / "soak", "--agents", "4", "--minutes", "1.6", "--seed", "2",
+                            "--kinds", "discovery_kill", "--discovery-kills", "1", "--fault-every", "5", "8",
+                            "--settle", "5", "--domain", "65", timeout=600)
+    assert done.returncode == 0, (done.stdout[-3000:], report.get("violations"))
+    rejoined = rejoined_while_server_down(report)
+    assert len(rejoined) == 1 and rejoined[0]["agent_back_s"] is not None, report["faults"]
+    assert rejoined[0]["agent_back_s"] <= report["bounds_s"]["agent_back"]
+    assert rejoined[0]["recovered_s"] <= rejoined[0]["bound_s"]
+    server = next(f for f in report["faults"] if f["kind"] == "discovery_kill")
+    assert server["recovered_s"] <= server["bound_s"], "the swarm went on stepping with one server gone"
+    assert report["leaked"] == []
