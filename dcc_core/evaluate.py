@@ -606,10 +606,12 @@ def main(argv: list[str] | None = None) -> int:
         return pogema.run_cli(args, shield)
     if args.maps is not None:
         parser.error("--maps goes with --pogema")
+    if args.lifelong and args.steps is None:
+        args.steps = args.max_steps  # the step limit of a one-shot case is the length of a lifelong one
+    elif args.lifelong and args.max_steps not in (None, args.steps):
+        parser.error(f"--steps {args.steps} and --max-steps {args.max_steps} disagree")
     if args.lifelong != (args.steps is not None):
         parser.error("--lifelong needs --steps N (and --steps goes with --lifelong)")
-    if args.lifelong and args.max_steps is not None:
-        parser.error("--lifelong runs --steps steps: no --max-steps")
     spec = PolicySpec(args.policy, args.comm_mode, args.form, args.expert_time_limit, shield,
                       args.tasks if args.lifelong else None, args.task_seed)
     if args.lifelong:

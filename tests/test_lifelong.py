@@ -61,6 +61,7 @@ def test_seeded_tasks_are_free_reachable_cells_no_other_agent_aims_at() -> None:
         for t in range(200):
             # Everyone teleports onto its goal: the task source must keep goals distinct every time.
             world.positions = world.goals.copy()
+            world._on_goal_before[:] = False  # as if each had just stepped onto its goal
             world._next_tasks()
             assert len({tuple(g) for g in world.goals.tolist()}) == 8
             assert (grid[world.goals[:, 0], world.goals[:, 1]] == 0).all()
@@ -204,3 +205,24 @@ def test_a_pogema_episode_with_our_policy_and_shield() -> None:
     # Published DCC on this map at 16 agents: every agent arrives (CSR 1); the shield does not lose that.
     assert metrics["CSR"] == 1.0 and metrics["ISR"] == 1.0 and metrics["SoC"] >= 16
     assert metrics["requests"] > 0
+
+
+class KeepGoal:
+    """A task source with no other task to give: the agent keeps its goal (a pocket with every cell taken)."""
+
+    def start(self, world: MAPFWorld) -> None:
+        pass
+
+    def next_goal(self, world: MAPFWorld, agent: int, goals: np.ndarray) -> np.ndarray:
+        return goals[agent].copy()
+
+
+def test_an_agent_left_on_its_goal_counts_its_arrival_once() -> None:
+    world = MAPFWorld(np.zeros((1, 3), dtype=np.int64), [[0, 0]], [[0, 1]], max_steps=20, tasks=KeepGoal())
+    world.step([RIGHT])
+    for _ in range(5):
+        world.step([STAY])
+    assert world.goals_reached.tolist() == [1] and world.reached_log == [(1, 0, (0, 1))]
+    world.step([RIGHT])
+    world.step([2])  # away and back: a second arrival
+    assert world.goals_reached.tolist() == [2]

@@ -248,6 +248,7 @@ class MAPFWorld:
         self.tasks = tasks
         self.goals_reached = np.zeros(self.num_agents, dtype=np.int64)  # per agent, lifelong
         self.reached_log: list[tuple[int, int, tuple[int, int]]] = []  # lifelong: (step, agent, goal reached)
+        self._on_goal_before = np.zeros(self.num_agents, dtype=bool)  # lifelong: on the goal before the last step
         self.done = tasks is None and bool(self.on_goal().all())
 
         self.goal_distances = distance_maps(grid, goals)  # int32 (n, rows, cols)
@@ -316,6 +317,7 @@ class MAPFWorld:
             raise RuntimeError("step() called on a finished episode (all agents are on their goals)")
         actions = np.asarray(actions, dtype=np.int64)
         new_positions, collided = resolve_moves(self.grid, self.positions, actions)
+        self._on_goal_before = self.on_goal()
         stays = actions == STAY
         table = self.rewards
         stay_reward = np.where(self.on_goal(), table.stay_on_goal, table.stay_off_goal)
@@ -334,7 +336,8 @@ class MAPFWorld:
     def _next_tasks(self) -> np.ndarray:
         """Lifelong: count the agents on their goals and hand each its next goal (seen from the next step on)."""
         assert self.tasks is not None
-        reached = self.on_goal()
+        # An arrival counts once: an agent the source left on its goal (no other free cell) is not counted again.
+        reached = self.on_goal() & ~self._on_goal_before
         if not reached.any():
             return reached
         goals = self.goals.copy()

@@ -30,6 +30,9 @@ dcc_sim:
     robot_pose_topic: pose  # under /agent_<i>; amcl_pose for nav2's AMCL
     shield: none          # none (the paper's rule), cs-pibt (central), or distributed (the agents agree)
     shield_top_priority: false
+    lifelong: false       # lifelong MAPF: a new goal on arrival; the episode runs max_steps steps
+    tasks: seeded         # lifelong: seeded random free cells, or a task file (dcc_core.world.tasks)
+    task_seed: 0
     executor: events      # every node: events (rclpy's C++ EventsExecutor) or single (SingleThreadedExecutor)
 dcc_monitor:
   ros__parameters:

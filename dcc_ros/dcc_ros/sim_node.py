@@ -33,7 +33,8 @@ from dcc_core.planning.shield import (
     ShieldConfig,
 )
 from dcc_core.world.grid import NUM_ACTIONS, STAY
-from dcc_core.world.mapf import MAPFWorld, fov_neighbours
+from dcc_core.world.mapf import MAPFWorld, TaskSource, fov_neighbours
+from dcc_core.world.tasks import task_source
 
 from . import wire
 from .auth import bad_mac_kind, swarm_key
@@ -81,6 +82,12 @@ class EpisodeRecord:
     conflicts: int = 0
     conflict_log: list[dict] = field(default_factory=list)  # the first conflicts: step, agents, cells
     finished: bool = False  # false: the simulator was stopped mid-episode (the record ends at `steps`)
+    # Lifelong MAPF: goals reached (in all, per agent), each with its step and cell, and goals per step.
+    lifelong: bool = False
+    goals_reached: int = 0
+    goals_reached_per_agent: list[int] = field(default_factory=list)
+    reached_log: list[list[int]] = field(default_factory=list)  # [step, agent, x, y] per goal reached
+    throughput: float = 0.0
 
 
 @dataclass
@@ -119,6 +126,11 @@ class SimConfig:
     shield_top_priority: bool = False
     shield_rescue_after: int = DEFAULT_RESCUE_AFTER
     shield_rescue_steps: int = DEFAULT_RESCUE_STEPS
+    # Lifelong MAPF: an agent on its goal gets its next one (dcc_core.world.tasks) in its next Observation;
+    # the episode runs max_steps steps.
+    lifelong: bool = False
+    tasks: str = "seeded"  # or a task file
+    task_seed: int = 0
 
 
 class SimNode(Node):
@@ -151,7 +163,10 @@ class SimNode(Node):
                                           c.shield_rescue_after, c.shield_rescue_steps)
         self.distributed = c.shield == "distributed"
         self.central_shield = c.shield not in ("none", "distributed")  # this node shields the agents' actions
-        self.episode = Episode(grid, starts, goals, self.max_steps, self.shield_config)
+        if c.lifelong and c.max_steps < 1:
+            raise ValueError("lifelong episodes need max_steps >= 1 (the steps they run)")
+        self.lifelong, self.tasks_spec, self.task_seed = c.lifelong, c.tasks, c.task_seed
+        self.episode = Episode(grid, starts, goals, self.max_steps, self.shield_config, self._tasks())
 
         self.map_pub = self.create_publisher(OccupancyGrid, MAP_TOPIC, LATCHED_QOS)
         self.status_pub = self.create_publisher(EpisodeStatus, STATUS_TOPIC, LATCHED_QOS)
@@ -192,6 +207,10 @@ class SimNode(Node):
     @property
     def world(self) -> MAPFWorld:
         return self.episode.world
+
+    def _tasks(self) -> TaskSource | None:
+        """A fresh task source per episode (lifelong), the same as dcc-eval --lifelong --tasks builds."""
+        return task_source(self.tasks_spec, self.task_seed) if self.lifelong else None
 
     # --- start-up: wait until every agent (and its peers) are matched -------------------------------
     def unmatched(self) -> dict[str, list[int]]:
@@ -235,7 +254,8 @@ class SimNode(Node):
 
     def start_episode(self, start_wait_s: float = 0.0) -> None:
         grid, starts, goals = self.instance
-        self.episode = Episode(grid, starts, goals, self.max_steps, self.shield_config)  # fresh shield priorities
+        # Fresh shield priorities and task stream.
+        self.episode = Episode(grid, starts, goals, self.max_steps, self.shield_config, self._tasks())
         if self.robots is not None:
             measured = self.robots.measured(starts)
             if not np.array_equal(measured, starts):
@@ -244,7 +264,8 @@ class SimNode(Node):
         # A fresh random id: a restarted simulator never reuses the id of an episode agents remember.
         self.episode_id = secrets.randbelow(2**31 - 1) + 1
         self.record = EpisodeRecord(episode_id=self.episode_id, case=self.case, num_agents=self.n,
-                                    start_wait_s=round(start_wait_s, 3), start_phases=dict(self.start_phases))
+                                    start_wait_s=round(start_wait_s, 3), start_phases=dict(self.start_phases),
+                                    lifelong=self.lifelong, goals_reached_per_agent=[0] * self.n)
         self.get_logger().info(f"episode {self.episode_id} starts (peers matched after {start_wait_s:.1f}s)")
         self.publish_step()
 
@@ -354,6 +375,13 @@ class SimNode(Node):
             self.get_logger().error(f"step {step.t}: agreed moves of agents {entry.get('agents')} conflict "
                                     f"(cells {entry.get('cells')}); they stay")
         rec.conflicts, rec.conflict_log = self.episode.conflicts.count, self.episode.conflicts.log
+        if step.reached is not None and step.reached.any():  # lifelong: the next Observations carry the new goals
+            rec.reached_log = [[t, i, x, y] for t, i, (x, y) in w.reached_log]
+            rec.goals_reached = int(w.goals_reached.sum())
+            rec.goals_reached_per_agent = w.goals_reached.tolist()
+            self.goals_pub.publish(self._pose_array(w.goals))
+        if self.lifelong:
+            rec.throughput = rec.goals_reached / max(w.t, 1)
         self.trace.write(self.case, *step.trace_step)
         rec.steps = w.t
         rec.requests += len(step.requests)

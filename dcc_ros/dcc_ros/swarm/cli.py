@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--agents-per-process", type=int, default=1, help="agent nodes hosted by one process")
     ap.add_argument("--episodes", type=int, default=sim["episodes"])
     ap.add_argument("--max-steps", type=int, default=sim["max_steps"], help="0: the paper's limit for the map size")
+    ap.add_argument("--lifelong", action="store_true", help="lifelong MAPF: an agent on its goal gets its next one in "
+                    "its Observation; the episode runs --max-steps steps (throughput in summary.json)")
+    ap.add_argument("--tasks", default=sim["tasks"], help="with --lifelong: seeded (random free cells) or a task file")
+    ap.add_argument("--task-seed", type=int, default=sim["task_seed"], help="with --tasks seeded: the seed")
     ap.add_argument("--step-deadline", type=float, default=sim["step_deadline_s"],
                     help="simulator's per-step deadline (s)")
     ap.add_argument("--wait-timeout", type=float, default=agents["request_timeout_s"],
@@ -176,6 +180,17 @@ def run(args: argparse.Namespace) -> int:
     if args.shield_timeout <= 0:
         print(f"dcc-swarm: --shield-timeout must be > 0, got {args.shield_timeout}", file=sys.stderr)
         return 2
+    if args.lifelong and args.max_steps < 1:
+        print("dcc-swarm: --lifelong needs --max-steps N >= 1, the steps of the episode", file=sys.stderr)
+        return 2
+    if args.lifelong and args.tasks != "seeded":
+        try:
+            from dcc_core.world.tasks import TaskList
+
+            TaskList(args.tasks)  # a bad file stops the run before anything starts
+        except (ValueError, OSError) as err:
+            print(f"dcc-swarm: {err}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("trace.jsonl", "sim_results.jsonl", "comm_steps.jsonl", "summary.json", "monitor_summary.json"):

@@ -60,7 +60,8 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
            "origin_x": getattr(args, "origin", (0.0, 0.0))[0], "origin_y": getattr(args, "origin", (0.0, 0.0))[1]}
     sim.update(shield=args.shield, shield_stall_steps=args.shield_stall_steps,
                shield_top_priority=args.shield_top_priority, shield_rescue_after=args.shield_rescue_after,
-               shield_rescue_steps=args.shield_rescue_steps)
+               shield_rescue_steps=args.shield_rescue_steps, lifelong=args.lifelong, tasks=args.tasks,
+               task_seed=args.task_seed)
     monitor = {**defaults[MONITOR], "num_agents": n, "out_dir": str(out),
                "bag_path": str(out / "bag") if args.bag else "", "bag_storage": args.bag_storage,
                "best_effort": args.best_effort}

@@ -49,6 +49,17 @@ def _shield_traffic(ep: dict) -> dict:
             "shield_rounds_p99": statistics.quantiles(rounds, n=100)[-1] if steps > 1 else float(rounds[0])}
 
 
+def _lifelong(ep: dict, counted: dict) -> dict:
+    """Lifelong MAPF: goals reached (the simulator's count), goals per step, and requests per goal reached."""
+    if not ep.get("lifelong"):
+        return {}
+    goals = ep["goals_reached"]
+    return {"lifelong": True, "throughput": ep["throughput"], "goals_reached": goals,
+            "goals_reached_per_agent": ep["goals_reached_per_agent"],
+            "requests_per_goal": counted.get("requests", ep["requests"]) / max(goals, 1),
+            "goals_log": ep["reached_log"]}
+
+
 def summarize(out: Path, started: float) -> dict:
     episodes = read_episode_records(out)
     monitor_file = out / "monitor_summary.json"
@@ -70,7 +81,7 @@ def summarize(out: Path, started: float) -> dict:
             "step_time_ms": {"median": statistics.median(times),
                              "p95": statistics.quantiles(times, n=20)[-1] if len(times) > 1 else times[0]},
             "start_wait_s": ep["start_wait_s"], "start_phases": ep.get("start_phases", {}),
-            "conflicts": ep.get("conflicts", 0), **_shield_traffic(ep),
+            "conflicts": ep.get("conflicts", 0), **_shield_traffic(ep), **_lifelong(ep, counted),
             **({"monitor_shield_messages": counted.get("shield_messages", 0),
                 "monitor_shield_bytes": counted.get("shield_bytes", 0)} if ep.get("shield_rounds") else {}),
         })
