@@ -3,7 +3,7 @@
     python -m dcc_core.pogema --policy P --pogema CONFIG.yaml [--shield MODE] [--maps N] --json OUT.json
     dcc-eval --policy P --pogema CONFIG.yaml ...   (the same)
 
-POGEMA (``pip install -e '.[pogema]'``) is imported only here and only when used. A benchmark config is one of
+POGEMA (the ``pogema`` extra; docs/running.md) is imported only here and only when used. A benchmark config is one of
 the pogema-benchmark repository's suites (``data/pogema/``): its ``environment`` (``collision_system``,
 ``on_target``, ``max_episode_steps``, ``seed``), the ``map_name`` and ``num_agents`` grid searches, and, where
 given, ``scenarios`` (64 start/target pairs per map; n agents take the first n). Maps come from ``maps.yaml``
@@ -39,7 +39,8 @@ from dcc_core.world.mapf import MAPFWorld
 POGEMA_MOVES = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))  # pogema.GridConfig.MOVES, (row, col)
 # Our action a moves by ACTIONS[a]; POGEMA's index of the same displacement.
 TO_POGEMA = np.array([POGEMA_MOVES.index(tuple(int(v) for v in ACTIONS[a])) for a in range(NUM_ACTIONS)])
-INSTALL_HINT = "pip install -e '.[pogema]' (pogema 1.4.0)"
+# Not into a venv with Ray: pogema's pydantic 1 breaks it (docs/running.md has the install beside the venv).
+INSTALL_HINT = "pip install -e '.[pogema]', or beside the venv: PYTHONPATH=.pogema (docs/running.md)"
 BORDERS = ("zero", "obstacle")
 
 
