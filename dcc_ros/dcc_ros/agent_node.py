@@ -185,6 +185,7 @@ class AgentNode(Node):
         self.shield_config = config
         self.distributed = config.shield == "distributed"
         self.shield_memory = self._new_shield_memory()
+        self._shield_goal: tuple[int, int] | None = None  # lifelong: the goal the memory measures towards
         self.shield_out: dict[int, Outbox] = {}
         self.seen_shielders: set[int] = set()
         self.shield_early: dict[tuple[int, int], list[wire.WireShield]] = {}
@@ -339,6 +340,7 @@ class AgentNode(Node):
             self.episode_id = obs.episode_id
             self.hidden = torch.zeros_like(self.hidden)
             self.shield_memory = self._new_shield_memory()
+            self._shield_goal = None
             self.shield_early = {k: v for k, v in self.shield_early.items() if k[0] == obs.episode_id}
             self.work, self.last_done_step = None, -1
             self.early = {k: v for k, v in self.early.items() if k[0] == obs.episode_id}
@@ -550,6 +552,9 @@ class AgentNode(Node):
     def _start_shield(self, work: StepWork) -> None:
         obs, c = work.obs, self.shield_config
         cell, goal = (int(obs.cell[0]), int(obs.cell[1])), (int(obs.goal[0]), int(obs.goal[1]))
+        if self._shield_goal is not None and goal != self._shield_goal:
+            self.shield_memory.retarget()  # lifelong: a new goal in the Observation, as DistributedShield.retarget
+        self._shield_goal = goal
         fov_cells = {j: (cell[0] + dx, cell[1] + dy) for j, (dx, dy) in work.neighbours.items()}
         fov_cells[self.agent_id] = cell
         peers = [j for j, (dx, dy) in work.neighbours.items() if abs(dx) + abs(dy) <= 2]
