@@ -63,15 +63,24 @@ def score(results: dict[str, dict[str, float]]) -> float:
     return sum(r["cases"] * r["success"] for r in results.values()) / max(1, total)
 
 
+# Probe fields stored narrow (a probe is a few MB wide); unpacking restores the batch's own dtypes.
+_NARROW = {"hidden0": np.float16, "positions": np.int16, "last_act": np.int8, "actions": np.int8, "labels": np.int8}
+_WIDE = {"hidden0": np.float32, "positions": np.int64, "last_act": np.int64, "actions": np.int64, "labels": np.int64}
+
+
 def _pack(batch: SequenceBatch) -> dict[str, Any]:
     state = dict(vars(batch))
     state["obs"] = pack_obs(batch.obs)
+    for key, dtype in _NARROW.items():
+        state[key] = state[key].astype(dtype)
     return state
 
 
 def _unpack(state: dict[str, Any]) -> SequenceBatch:
     fields = dict(state)
     fields["obs"] = unpack_obs(fields["obs"])
+    for key, dtype in _WIDE.items():
+        fields[key] = np.asarray(fields[key]).astype(dtype)
     return SequenceBatch(**fields)
 
 
@@ -190,7 +199,10 @@ class Guard:
     def state_dict(self, with_optimizer: bool = True) -> dict[str, Any]:
         best_state = self.best_state
         if best_state is not None and not with_optimizer:
-            best_state = {"model": best_state["model"]}
+            # The compact form: no optimizer, and the rollback target in half precision (its rounding, ~1e-3
+            # relative, is far below what a rollback undoes), so the file stays about one model's size.
+            best_state = {"model": {k: v.half() if v.is_floating_point() else v
+                                    for k, v in best_state["model"].items()}}
         return {"history": self.history, "best": self.best, "best_state": best_state, "drops": self.drops,
                 "lr_scale": self.lr_scale, "rollbacks": self.rollbacks,
                 "probes": [_pack(p) for p in self.probes], "probe_start": self.probe_start,
@@ -200,6 +212,10 @@ class Guard:
         self.history = list(state.get("history", []))
         self.best = state.get("best")
         self.best_state = state.get("best_state")
+        if self.best_state is not None:
+            model = self.best_state["model"]
+            self.best_state = {**self.best_state, "model": {k: v.float() if v.is_floating_point() else v
+                                                            for k, v in model.items()}}
         self.drops = int(state.get("drops", 0))
         self.lr_scale = float(state.get("lr_scale", 1.0))
         self.rollbacks = int(state.get("rollbacks", 0))
