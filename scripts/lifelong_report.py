@@ -5,7 +5,8 @@ pockets.
 
 A seeded task is a random free cell of the agent's own connected component (as POGEMA's generator draws them),
 so an agent whose start lies in a pocket of two free cells steps between them and reaches a goal every step.
-The second throughput column leaves such agents (components of at most ``--pocket`` cells) out.
+The second throughput column leaves such agents (components of at most ``--pocket`` cells) out. Conflicts are the
+shield's audit (executed moves the world's rules had to undo); they are not counted without a shield.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def main() -> None:
             shield = r["shield"] if r["policy"] != "expert" else "-"
             print(f"| {path.stem} | {r['num_agents']} | {r['steps']} | {shield} "
                   f"| {case['throughput']:.3f} | {int(pocket.sum())} | {outside:.3f} | {r['requests_per_goal']:.2f} "
-                  f"| {r['conflicts']} | {int(per_agent[~pocket].min())} |")
+                  f"| {r['conflicts'] if shield not in ('none', '-') else '-'} | {int(per_agent[~pocket].min())} |")
 
 
 if __name__ == "__main__":
