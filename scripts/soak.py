@@ -17,7 +17,7 @@ OUT/sim/seg_<k>). The faults, one every `--fault-every` seconds, drawn from `--s
 - launcher_kill: SIGKILL of the agents' launcher itself: every process it started must be gone within its bound,
   and a second launcher on the same machine must start cleanly and the swarm step again;
 - loss, delay: a burst of loss (up to 20 %) or delay on every agent's incoming protocol messages, through the
-  agents' fault-control file (`dcc_ros.fault_control`).
+  file DCC_FAULT_CONTROL names, which every agent reads again when it changes (`dcc_ros.agent_node`).
 
 Written to OUT: `faults.jsonl` (what, when, which process, as it happens), `soak.json` (figures and invariants),
 `soak.png` (step time and agents alive over wall time). Exit 0 only when every invariant held.
@@ -57,7 +57,9 @@ FAULT_CONTROL_ENV = "DCC_FAULT_CONTROL"
 STEP_BOUND_S = {"agent_kill": 10.0, "agent_stop": 10.0, "loss": 10.0, "delay": 10.0, "discovery_kill": 10.0,
                 "sim_restart": 60.0, "monitor_restart": 60.0, "launcher_kill": 120.0}
 AGENT_BACK_S = 30.0
-LAUNCHER_GONE_S = 10.0  # after a SIGKILL of a launcher, all it started must be gone within this
+# After a SIGKILL of a launcher, all it started must be gone within this: each agent gets SIGTERM and ends its
+# participant in order, which took 11-12 s for 32 agent processes at a load average of 40 on 2 cores.
+LAUNCHER_GONE_S = 30.0
 KINDS = ["agent_kill", "agent_stop", "sim_restart", "monitor_restart", "discovery_kill", "launcher_kill", "loss",
          "delay"]
 MOVES = {0: (-1, 0), 1: (1, 0), 2: (0, -1), 3: (0, 1), 4: (0, 0)}  # dcc_core's action order: up down left right stay
@@ -88,6 +90,13 @@ def _pdeathsig() -> None:
 
     ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # die with the soak, even by SIGKILL
     os.setpgrp()
+
+
+def _running(pid: int) -> bool:
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
 
 
 def tagged_processes(tag: str) -> list[psutil.Process]:
@@ -480,12 +489,12 @@ class Soak:
             deadline = time.monotonic() + LAUNCHER_GONE_S
             left = before
             while time.monotonic() < deadline and left:
-                left = {pid for pid in left if psutil.pid_exists(pid) and psutil.Process(pid).status() != "zombie"}
+                left = {pid for pid in left if _running(pid)}
                 time.sleep(0.2)
             fault.detail["left_after_kill"] = sorted(left)
             if left:
                 self.leaks_mid_run.append({"after": "launcher SIGKILL", "pids": sorted(left)})
-            fault.detail["gone_s"] = round(self.now() - t, 2)
+            fault.detail["gone_s"] = round(self.now() - t, 2) if not left else None
             self.start_agents()  # a second launcher on the same machine must start cleanly
             fault.end_t = self.now()
             # Back when every agent of the new launcher has matched its endpoints.
