@@ -209,6 +209,20 @@ def scheduled_lr(config: ImitationConfig, since_start: int) -> float:
     return c.lr_final + 0.5 * (c.lr - c.lr_final) * (1.0 + math.cos(math.pi * frac))
 
 
+def start_from(trainer: ImitationTrainer, path: Path, config: ImitationConfig) -> bool:
+    """Take an earlier run's weights (and moving average) and, if it stored one, its curriculum; True if it did."""
+    state = load_checkpoint(path)
+    trainer.net.load_state_dict(state["model"])
+    if trainer.ema is not None:
+        trainer.ema.load({"model": state["model"]})
+    if "curriculum" not in state:
+        return False
+    # Continue from what the earlier run unlocked, judged by this run's window.
+    trainer.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]), config.curriculum)
+    trainer.collector.curriculum = trainer.curriculum
+    return True
+
+
 def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None,
         init_from: Path | None = None, save_dataset: bool = False) -> ImitationTrainer:
     """Train (``common.train_loop``), checkpointing to ``run_dir/checkpoint.pt``; resumable."""
@@ -216,14 +230,7 @@ def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None,
     if resume is not None:
         trainer.load_state_dict(load_checkpoint(resume))
     elif init_from is not None:
-        state = load_checkpoint(init_from)
-        trainer.net.load_state_dict(state["model"])
-        if trainer.ema is not None:
-            trainer.ema.load({"model": state["model"]})
-        if "curriculum" in state:  # continue from what the earlier run unlocked, judged by this run's window
-            trainer.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]),
-                                                   config.curriculum)
-            trainer.collector.curriculum = trainer.curriculum
+        start_from(trainer, init_from, config)
     train_loop(trainer, config, Path(run_dir))
     return trainer
 

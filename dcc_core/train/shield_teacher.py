@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcc_core.data.instances import Curriculum
 from dcc_core.planning.expert import SolverConfig, plan_actions, solve
 from dcc_core.planning.shield import CSPIBTShield
 from dcc_core.train.common import (
@@ -39,7 +38,6 @@ from dcc_core.train.common import (
     _EnvSlot,
     imitation_loss,
     load_checkpoint,
-    retune_curriculum,
     save_atomic,
     to_tensors,
     train_loop,
@@ -48,7 +46,7 @@ from dcc_core.train.common import (
 from dcc_core.train.config import ImitationConfig, ShieldTeacherConfig
 from dcc_core.train.export import COMPACT_KEYS
 from dcc_core.train.guard import Guard, accuracies, summary, validation_evaluator
-from dcc_core.train.imitation import ImitationTrainer, collector_config, max_team
+from dcc_core.train.imitation import ImitationTrainer, collector_config, max_team, start_from
 from dcc_core.train.replay import PrioritizedSequenceReplay, SequenceBatch
 
 
@@ -307,14 +305,8 @@ def run(config: ImitationConfig, run_dir: Path, resume: Path | None = None, init
     trainer = ShieldTeacherTrainer(config, save_dataset, run_dir)
     if resume is not None:
         trainer.load_state_dict(load_checkpoint(resume))
-    elif init_from is not None:
-        state = load_checkpoint(init_from)
-        trainer.net.load_state_dict(state["model"])
-        if trainer.ema is not None:
-            trainer.ema.load({"model": state["model"]})
-        if "curriculum" in state:
-            trainer.curriculum = retune_curriculum(Curriculum.from_state_dict(state["curriculum"]), config.curriculum)
-            trainer.collector.curriculum = trainer.shield_collector.curriculum = trainer.curriculum
+    elif init_from is not None and start_from(trainer, init_from, config):
+        trainer.shield_collector.curriculum = trainer.curriculum
     try:
         train_loop(trainer, config, run_dir)
     finally:
