@@ -7,7 +7,8 @@ servers (redundant: every participant is a client of both through ROS_DISCOVERY_
 simulator and the monitor (`--agents-here none`, episodes back to back), one for the agent processes
 (`--no-sim --respawn`), all sharing one swarm key. A simulator or monitor restart is a SIGKILL of that process:
 its launcher stops the other and exits, and the soak starts a fresh one (a new segment of the trace, in
-OUT/sim/seg_<k>). The faults, one every `--fault-every` seconds, drawn from `--seed`:
+OUT/sim/seg_<k>). The faults, one every `--fault-every` seconds, drawn from `--seed` (the kinds in shuffled
+rounds, but discovery-server and launcher kills `--discovery-kills` / `--launcher-kills` times, evenly spread):
 
 - agent_kill: SIGKILL of a random agent process (the launcher respawns it);
 - agent_stop: SIGSTOP of an agent process for a few seconds, then SIGCONT (a stalled robot);
@@ -60,6 +61,9 @@ AGENT_BACK_S = 30.0
 # After a SIGKILL of a launcher, all it started must be gone within this: each agent gets SIGTERM and ends its
 # participant in order, which took 11-12 s for 32 agent processes at a load average of 40 on 2 cores.
 LAUNCHER_GONE_S = 30.0
+# Kinds applied a given number of times at even intervals (the offset: where in its share of the window), not in
+# every round of the others.
+SCHEDULED = {"discovery_kill": 0.3, "launcher_kill": 0.6}
 KINDS = ["agent_kill", "agent_stop", "sim_restart", "monitor_restart", "discovery_kill", "launcher_kill", "loss",
          "delay"]
 MOVES = {0: (-1, 0), 1: (1, 0), 2: (0, -1), 3: (0, 1), 4: (0, 0)}  # dcc_core's action order: up down left right stay
@@ -517,13 +521,16 @@ class Soak:
             fault.end_t = self.now()
 
     def next_kind(self, kinds: list[str]) -> str | None:
-        """The next fault: every other kind in turn (shuffled per round); the discovery-server kills at even
-        intervals of the run's fault window (the first after a round's first few faults, so short runs get one)."""
-        if self.ds_due and self.now() >= self.ds_due[0]:
-            self.ds_due.pop(0)
-            return "discovery_kill"
+        """The next fault: every other kind in turn (shuffled per round); the discovery-server and launcher kills
+        at even intervals of the run's fault window (the first after a round's first few faults, so short runs
+        get one). A launcher kill restarts every agent process: scheduled, so agents live long enough between two
+        of them for their memory growth to be measured."""
+        for kind, due in self.due.items():
+            if due and self.now() >= due[0]:
+                due.pop(0)
+                return kind
         if not kinds:
-            others = [k for k in self.args.kinds if k != "discovery_kill"]
+            others = [k for k in self.args.kinds if k not in SCHEDULED]
             self.rng.shuffle(others)
             kinds += others
         return kinds.pop(0) if kinds else None
@@ -558,9 +565,10 @@ class Soak:
         end = self.t0 + a.minutes * 60
         started = self.wait_for_steps(5, timeout=a.start_timeout)
         window = (self.now(), a.minutes * 60 - a.settle)
-        ds = a.discovery_kills if "discovery_kill" in a.kinds else 0
         span = max(0.0, window[1] - window[0])
-        self.ds_due = [window[0] + span * (i + 0.3) / ds for i in range(ds)] if started else []
+        counts = {"discovery_kill": a.discovery_kills, "launcher_kill": a.launcher_kills}
+        self.due = {kind: [window[0] + span * (i + offset) / counts[kind] for i in range(counts[kind])]
+                    if started and kind in a.kinds else [] for kind, offset in SCHEDULED.items()}
         print(f"soak: {a.agents} agents, {a.minutes} min; first steps after {self.now():.0f} s" if started
               else "soak: the swarm never started", flush=True)
         kinds: list[str] = []
@@ -571,8 +579,9 @@ class Soak:
             self.sleep(gap)
             self.recovered_from_last()
             kind = self.next_kind(kinds)
-            if kind is None and self.ds_due:  # only discovery kills asked: wait for the next one
-                self.sleep(max(0.0, self.ds_due[0] - self.now()))
+            pending = [due[0] for due in self.due.values() if due]
+            if kind is None and pending:  # only scheduled kinds asked: wait for the next one
+                self.sleep(max(0.0, min(pending) - self.now()))
                 continue
             if kind is None:
                 break
@@ -893,7 +902,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wait-timeout", type=float, default=0.5)
     ap.add_argument("--lost-after", type=int, default=2)
     ap.add_argument("--fault-every", type=float, nargs=2, default=[20.0, 40.0], metavar=("MIN_S", "MAX_S"))
-    ap.add_argument("--discovery-kills", type=int, default=3)
+    ap.add_argument("--discovery-kills", type=int, default=3, help="discovery-server kills, evenly spread")
+    ap.add_argument("--launcher-kills", type=int, default=2, help="SIGKILLs of the agents' launcher, evenly spread")
     ap.add_argument("--kinds", nargs="+", choices=KINDS, default=KINDS, help="the fault kinds to apply")
     ap.add_argument("--settle", type=float, default=30.0, help="no fault in the last this many seconds")
     ap.add_argument("--start-timeout", type=float, default=300.0)

@@ -118,6 +118,57 @@ def test_killed_agent_is_respawned_and_rejoins(lively_policy: Path, eight_agents
            timeouts=summary["timeouts"], step_ms_median=summary["step_time_ms"]["median"])
 
 
+def discovery_server(launcher: subprocess.Popen, k: int) -> psutil.Process:
+    for child in psutil.Process(launcher.pid).children():
+        cmd = child.cmdline()
+        if cmd and cmd[0].endswith("fast-discovery-server") and cmd[cmd.index("-i") + 1] == str(k):
+            return child
+    raise AssertionError(f"no discovery server {k}")
+
+
+def test_swarm_discovery_has_no_single_point_of_failure(lively_policy: Path, eight_agents: Path,
+                                                        ros_env: dict[str, str], tmp_path: Path) -> None:
+    """dcc-swarm runs two discovery servers: an agent respawned while one is frozen rejoins through the other,
+    and a server that dies is started again while the swarm goes on."""
+    out = tmp_path / "o"
+    proc = subprocess.Popen(swarm_command(lively_policy, eight_agents, out, "--max-steps", "100000", *FAST,
+                                          "--respawn", "--discovery", "server"), env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    trace = out / "trace.jsonl"
+    wait_for_steps(trace, 6)
+    frozen = discovery_server(proc, 0)
+    frozen.suspend()  # alive to the launcher, deaf to everyone: only server 1 answers
+    try:
+        agent_process(proc, 3).send_signal(signal.SIGKILL)
+        log = out / "logs" / "dcc_agent_3.log"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
+            time.sleep(0.2)
+        assert log.read_text().count("endpoints matched") == 2, "the respawned agent found its peers"
+        rejoined_at = sum(1 for _ in trace.open())
+        wait_for_steps(trace, rejoined_at + 5)
+    finally:
+        frozen.resume()
+    killed = discovery_server(proc, 1)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(timeout=10)
+    time.sleep(1.0)
+    assert discovery_server(proc, 1).pid != killed.pid, "the launcher started server 1 again"
+    stepped = sum(1 for _ in trace.open())
+    wait_for_steps(trace, stepped + 5)
+    proc.send_signal(signal.SIGINT)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, output
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["discovery_servers"]) == 2 and summary["discovery"] == "server"
+    assert [(r["process"], r["exit"]) for r in summary["discovery_restarts"]] == [("discovery_server_1", -9)]
+    assert [(r["process"], r["exit"]) for r in summary["respawns"]] == [("dcc_agent_3", -9)]
+    records = read_trace(trace)
+    assert any(rec["actions"][3] != 4 for rec in records[rejoined_at:]), "the respawned agent acts again"
+    report("discovery server frozen, agent respawned; other server killed", steps=summary["steps"],
+           timeouts=summary["timeouts"])
+
+
 def test_restarted_simulator_starts_a_new_episode(lively_policy: Path, eight_agents: Path,
                                                   ros_env: dict[str, str], tmp_path: Path) -> None:
     """Agents outlive a simulator restart: new episode id, fresh hidden state, nothing from the old one."""

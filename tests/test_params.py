@@ -94,7 +94,9 @@ def test_swarm_flags_default_to_the_defaults_file(tmp_path: Path) -> None:
     files = write_params(tmp_path, args, 8)
     written = {name: next(iter(yaml.safe_load(files[name].read_text()).values()))["ros__parameters"]
                for name in ("dcc_sim", "dcc_monitor", "agents", "dcc_fake_robots")}
-    run_own = {"dcc_sim": {"trace_path", "result_path", "instance_path"}, "dcc_monitor": {"out_dir"},
+    # The start waits for the monitor dcc-swarm runs, which expects one writer per other agent on each inbox.
+    run_own = {"dcc_sim": {"trace_path", "result_path", "instance_path", "wait_for_monitor"},
+               "dcc_monitor": {"out_dir", "inbox_writers"},
                "agents": {"policy", "num_agents", "inbox_readers", "shared_weights_dir"}, "dcc_fake_robots": set()}
     for name, section in (("dcc_sim", SIM), ("dcc_monitor", MONITOR), ("agents", AGENTS),
                           ("dcc_fake_robots", FAKE_ROBOTS)):
@@ -102,14 +104,18 @@ def test_swarm_flags_default_to_the_defaults_file(tmp_path: Path) -> None:
         assert set(written[name]) == set(expected), name
         assert {k: v for k, v in written[name].items() if k not in run_own[name]} == \
             {k: v for k, v in expected.items() if k not in run_own[name]}, name
+    assert written["dcc_sim"]["wait_for_monitor"] and written["dcc_monitor"]["inbox_writers"] == 7
 
 
 def test_launch_arguments_override_the_defaults_file() -> None:
     untouched = launch_parameters(DEFAULTS, {name: str(DEFAULTS[sections[0]][name])
                                              for name, sections in LAUNCH_ARGUMENTS.items()})
-    # The launch gives every node the simulator's agent count (an agent's own default, 0, means unknown).
-    assert untouched == {SIM: DEFAULTS[SIM], MONITOR: DEFAULTS[MONITOR],
-                         AGENTS: {**DEFAULTS[AGENTS], "num_agents": DEFAULTS[SIM]["num_agents"]}}
+    # The launch gives every node the simulator's agent count (an agent's own default, 0, means unknown), and
+    # starts the first episode once its monitor has matched every agent's writer to each inbox.
+    n = DEFAULTS[SIM]["num_agents"]
+    assert untouched == {SIM: {**DEFAULTS[SIM], "wait_for_monitor": True},
+                         MONITOR: {**DEFAULTS[MONITOR], "inbox_writers": n - 1},
+                         AGENTS: {**DEFAULTS[AGENTS], "num_agents": n}}
     given = launch_parameters(DEFAULTS, {"num_agents": "4", "seed": "3", "executor": "single"})
     for section in (SIM, MONITOR, AGENTS):
         assert given[section]["num_agents"] == 4 and given[section]["executor"] == "single"

@@ -80,6 +80,10 @@ def test_the_launch_paths_messages_are_signed(lively_policy: Path, ros_env: dict
     agents = [subprocess.Popen([py, "-m", "dcc_ros.agent_node", "--ros-args", "-r", f"__node:=dcc_agent_host_{i}",
                                 "--params-file", str(files[AGENTS]), "-p", f"agent_ids:={i}"], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(n)]
+    # The launch's monitor: the simulator starts the episode once it has matched every inbox writer.
+    agents.append(subprocess.Popen([py, "-m", "dcc_ros.monitor_node", "--ros-args", "--params-file",
+                                    str(files[MONITOR])], env=env, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.DEVNULL))
     try:
         sim = subprocess.run([py, "-m", "dcc_ros.sim_node", "--ros-args", "--params-file", str(files[SIM])],
                              env=env, capture_output=True, text=True, timeout=240)

@@ -18,6 +18,7 @@ dcc_sim:
     lost_after_steps: 2
     start_timeout_s: 180.0  # forked agents match in seconds (64: about 14 s); 128 on 80x80 about a minute
     wait_for_peers: true
+    wait_for_monitor: false # the first episode also waits for the monitor (dcc-swarm and the launch file: true)
     resolution: 1.0       # metres per cell of the OccupancyGrid
     origin_x: 0.0         # metres: the map frame's point at cell (0, 0)'s corner
     origin_y: 0.0
@@ -41,6 +42,7 @@ dcc_monitor:
     bag_path: ""          # a rosbag2 of the protocol topics
     bag_storage: mcap     # mcap (Jazzy's default) or sqlite3
     best_effort: false
+    inbox_writers: 0      # writers per agent inbox to match before ready (dcc-swarm: the other agents, up to 32)
     executor: events
 dcc_agent_host:           # one agent process (agent_ids is its own: "3", "0,2,5", "4-7")
   ros__parameters:

@@ -23,17 +23,20 @@ from pathlib import Path
 from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request, ShieldMessage
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
+from std_msgs.msg import Bool
 
 from . import wire
 from .auth import bad_mac_kind, swarm_key
 from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
 from .runtime import run_node
-from .topics import COMM_STATS_TOPIC, STATUS_TOPIC, reply_topic, request_topic, shield_topic
+from .topics import COMM_STATS_TOPIC, MONITOR_READY_TOPIC, STATUS_TOPIC, reply_topic, request_topic, shield_topic
 
 DRAIN_SETTLE_S = 0.5  # an ended episode closes when its requests are all counted and this long passed quietly,
 DRAIN_QUIET_S = 2.0  # or after this long without one of its messages,
 DRAIN_MAX_S = 60.0  # or, at the latest, this long after the episode ended
+READY_QUIET_S = 1.0  # ready: every inbox writer matched and their history taken (this long without a message),
+READY_MAX_S = 60.0  # or, at the latest, this long after start-up (with a warning naming what is unmatched)
 
 
 @dataclass
@@ -100,6 +103,9 @@ class MonitorConfig:
     bag_path: str = ""
     bag_storage: str = "mcap"  # mcap (Jazzy's default) or sqlite3
     best_effort: bool = False
+    # Writers each agent's inbox has when every agent is up (dcc-swarm: the other agents, when they create their
+    # publishers ahead); the monitor reports ready only once it matched that many (and all the graph lists).
+    inbox_writers: int = 0
 
 
 class MonitorNode(Node):
@@ -134,14 +140,56 @@ class MonitorNode(Node):
         self.bag = (BagRecorder(Path(bag), topics + [(STATUS_TOPIC, "dcc_msgs/msg/EpisodeStatus")], storage)
                     if bag else None)
         qos = inbox_qos(best_effort)
+        self.inbox_subs = []
         for i in range(n):
             req_t, rep_t = request_topic(i), reply_topic(i)
-            self.create_subscription(Request, req_t, lambda d, t=req_t: self.on_request(t, d), qos, raw=True)
-            self.create_subscription(Reply, rep_t, lambda d, t=rep_t: self.on_reply(t, d), qos, raw=True)
-            self.create_subscription(ShieldMessage, shield_topic(i), self.on_shield, qos, raw=True)
+            self.inbox_subs += [
+                self.create_subscription(Request, req_t, lambda d, t=req_t: self.on_request(t, d), qos, raw=True),
+                self.create_subscription(Reply, rep_t, lambda d, t=rep_t: self.on_reply(t, d), qos, raw=True),
+                self.create_subscription(ShieldMessage, shield_topic(i), self.on_shield, qos, raw=True)]
         self.create_subscription(EpisodeStatus, STATUS_TOPIC, self.on_status, LATCHED_QOS, raw=True)
         self.stats_pub = self.create_publisher(CommStats, COMM_STATS_TOPIC, EVENT_QOS)
         self.create_timer(0.1, self.check_drains)
+        # The start barrier's last piece (the simulator's wait_for_monitor): false until every inbox writer is
+        # matched and the history they replay (transient local: earlier episodes, after a restart) is taken, so
+        # the first episode's messages are never queued behind it. Messages taken before then are not counted.
+        self.inbox_writers = c.inbox_writers
+        self.is_ready = False
+        self.started = time.monotonic()
+        self.last_arrival = self.started
+        self.matched_writers = 0
+        self.joined_running = False  # the status says an episode runs: the swarm will not go quiet for us
+        self.ready_pub = self.create_publisher(Bool, MONITOR_READY_TOPIC, LATCHED_QOS)
+        self.ready_pub.publish(Bool(data=False))
+        self.ready_timer = self.create_timer(0.2, self.check_ready)
+
+    def unmatched_inboxes(self) -> list[str]:
+        """Inbox topics with fewer matched writers than expected or than the graph lists."""
+        missing = []
+        for sub in self.inbox_subs:
+            expected = max(self.inbox_writers if not sub.topic_name.endswith("/shield") else 0,
+                           self.count_publishers(sub.topic_name))
+            if sub.get_publisher_count() < expected:
+                missing.append(sub.topic_name)
+        return missing
+
+    def check_ready(self) -> None:
+        now = time.monotonic()
+        missing = self.unmatched_inboxes()
+        matched = sum(sub.get_publisher_count() for sub in self.inbox_subs)
+        if matched != self.matched_writers:  # a writer matched just now replays its history next: wait for it
+            self.matched_writers, self.last_arrival = matched, now
+        settled = self.joined_running or now - self.last_arrival >= READY_QUIET_S
+        if (missing or not settled) and now - self.started < READY_MAX_S:
+            return
+        if missing:
+            self.get_logger().warning(f"ready after {READY_MAX_S:.0f}s with {len(missing)} inboxes not fully "
+                                      f"matched (first: {missing[0]}); their earlier messages may be missed")
+        self.ready_timer.cancel()
+        self.is_ready = True
+        self.ready_pub.publish(Bool(data=True))
+        self.get_logger().info(f"ready: every inbox writer matched after {now - self.started:.1f}s "
+                               f"({self.rejected['before-ready']} earlier messages not counted)")
 
     def _counts(self, episode: int, step: int) -> StepCounts:
         key = (episode, step)
@@ -164,7 +212,11 @@ class MonitorNode(Node):
             return None
 
     def _genuine(self, kind: str, msg) -> bool:  # noqa: ANN001
-        """Signed by a swarm member and not a repeated delivery."""
+        """Signed by a swarm member, not a repeated delivery, and sent for an episode the monitor counts."""
+        if not self.is_ready:
+            self.last_arrival = time.monotonic()
+            self.rejected["before-ready"] += 1
+            return False
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
             self.rejected[bad_mac_kind(kind, self.key)] += 1
             return False
@@ -229,6 +281,7 @@ class MonitorNode(Node):
         msg = self._decode(STATUS_TOPIC, data, EpisodeStatus)
         if msg is None:
             return
+        self.joined_running |= not self.is_ready and msg.state == EpisodeStatus.RUNNING
         if msg.state in (EpisodeStatus.SUCCEEDED, EpisodeStatus.TIMED_OUT, EpisodeStatus.ABORTED):
             # The last messages travel on other topics, and on a loaded machine the monitor may lag far
             # behind: drain until the requests the agents reported have all been counted, or traffic stops.

@@ -63,4 +63,8 @@ def launch_parameters(defaults: dict[str, dict[str, Any]], given: dict[str, str]
     for name, text in given.items():
         for section in LAUNCH_ARGUMENTS[name]:
             params[section][name] = _typed(defaults[section][name], text)
+    # The launch starts a monitor with the swarm: the first episode waits until it counts every inbox.
+    n, agents = params[SIM]["num_agents"], params[AGENTS]
+    params[SIM]["wait_for_monitor"] = True
+    params[MONITOR]["inbox_writers"] = n - 1 if agents.get("precreate_publishers") and agents.get("num_agents") else 0
     return params

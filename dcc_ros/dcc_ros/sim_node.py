@@ -49,6 +49,7 @@ from .topics import (
     COMMANDED_TOPIC,
     GOALS_TOPIC,
     MAP_TOPIC,
+    MONITOR_READY_TOPIC,
     POSES_TOPIC,
     STATUS_TOPIC,
     action_topic,
@@ -107,6 +108,7 @@ class SimConfig:
     lost_after_steps: int = 2
     start_timeout_s: float = 180.0  # forked agents match in seconds (64: about 14 s)
     wait_for_peers: bool = True
+    wait_for_monitor: bool = False  # the first episode also waits for the monitor's ready (dcc-swarm, the launch file)
     resolution: float = 1.0
     origin_x: float = 0.0  # metres: the map frame's point at cell (0, 0)'s corner
     origin_y: float = 0.0
@@ -178,6 +180,10 @@ class SimNode(Node):
                                   self.drops, self.on_robots_arrived, c.robot_pose_type, c.robot_pose_topic)
                        if c.pose_source == "robots" else None)
         self.ready: set[int] = set()
+        self.monitor_ready = not c.wait_for_monitor
+        if c.wait_for_monitor:  # the latest monitor's word: a restarted one says false until it has caught up
+            self.create_subscription(Bool, MONITOR_READY_TOPIC, lambda m: setattr(self, "monitor_ready", m.data),
+                                     LATCHED_QOS)
         for i in range(self.n):
             self.create_subscription(Bool, ready_topic(i), lambda m, i=i: m.data and self.ready.add(i), LATCHED_QOS)
         # Observations and actions go as raw CDR (`wire`): rclpy's Python messages cost more than the step.
@@ -226,11 +232,12 @@ class SimNode(Node):
         return report
 
     def peers_matched(self) -> bool:
-        return not any(self.unmatched().values())
+        return not any(self.unmatched().values()) and self.monitor_ready
 
     def try_start(self) -> None:
         waited = time.monotonic() - self.created
-        for kind, ids in self.unmatched().items():  # the phases of the start, logged as each completes
+        phases = {**self.unmatched(), "monitor": [] if self.monitor_ready else [-1]}
+        for kind, ids in phases.items():  # the phases of the start, logged as each completes
             if not ids and kind not in self.start_phases:
                 self.start_phases[kind] = round(waited, 2)
                 self.get_logger().info(f"start: {kind} complete after {waited:.1f}s")
@@ -239,7 +246,8 @@ class SimNode(Node):
                 # The run never started: say who was missing, in the log and in the results file, and exit 3.
                 report = self.unmatched()
                 agents = sorted(set().union(*report.values()))
-                detail = "; ".join(f"{kind}: {ids}" for kind, ids in report.items() if ids)
+                detail = "; ".join([f"{kind}: {ids}" for kind, ids in report.items() if ids]
+                                   + ([] if self.monitor_ready else ["the monitor not ready"]))
                 self.get_logger().error(f"agents {agents} not matched after {self.start_timeout:.0f}s ({detail}); "
                                         "giving up")
                 if self.result_path is not None:

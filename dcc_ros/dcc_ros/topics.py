@@ -7,6 +7,7 @@ STATUS_TOPIC = "/dcc/status"
 POSES_TOPIC = "/dcc/poses"
 GOALS_TOPIC = "/dcc/goals"
 COMM_STATS_TOPIC = "/dcc/comm_stats"
+MONITOR_READY_TOPIC = "/dcc/monitor_ready"  # std_msgs/Bool, latched: the monitor counts from here on
 COMMANDED_TOPIC = "/dcc/commanded"  # PoseArray: the cells the last step commanded (the robots' targets)
 
 

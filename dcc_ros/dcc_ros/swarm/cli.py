@@ -107,13 +107,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--shared-weights", action=argparse.BooleanOptionalAction, default=True,
                     help="agent processes map one copy of the policy weights (better use of the caches)")
     ap.add_argument("--discovery", choices=["auto", "server", "simple"], default="auto",
-                    help="server: start a Fast DDS discovery server and make every node its client; simple: every "
-                         f"participant discovers every other (O(N^2)); auto: server above {SERVER_ABOVE} processes")
-    ap.add_argument("--discovery-server", metavar="HOST:PORT", default="",
-                    help="with --discovery server: use this running discovery server (other hosts' swarm members "
-                         "use it too) instead of starting one on 127.0.0.1")
+                    help="server: start Fast DDS discovery servers and make every node a client of each; simple: "
+                         f"every participant discovers every other (O(N^2)); auto: server above {SERVER_ABOVE} "
+                         "processes")
+    ap.add_argument("--discovery-servers", type=int, default=2, metavar="K",
+                    help="how many discovery servers to start on 127.0.0.1 (redundant: a node started while one is "
+                         "down finds its peers through another; one that dies is started again)")
+    ap.add_argument("--discovery-server", metavar="HOST:PORT[;HOST:PORT]", default="",
+                    help="with --discovery server: use these running discovery servers (other hosts' swarm members "
+                         "use them too; Fast DDS's list, a server's id its position) instead of starting some")
     ap.add_argument("--serve-discovery", action="store_true",
-                    help="start the discovery server of --discovery-server here, listening on its HOST:PORT")
+                    help="start the discovery servers of --discovery-server here, listening on their HOST:PORT")
     ap.add_argument("--agents-here", default="all", metavar="IDS",
                     help="which agents this launcher runs: all, none, or ids like 0-3,8 (a swarm across hosts runs "
                          "the rest on other hosts, each with its own dcc-swarm --no-sim)")
@@ -207,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     processes = -(-n // args.agents_per_process)
     try:
-        discovery, server_address, server_argv = discovery_plan(args, processes)
+        discovery, server_address, server_argvs = discovery_plan(args, processes)
     except (ValueError, FileNotFoundError) as err:
         print(f"dcc-swarm: {err}", file=sys.stderr)
         return 2
@@ -218,10 +222,11 @@ def run(args: argparse.Namespace) -> int:
     profile = transport_profile(args, n)
     if profile is not None:
         env.update(profile_env(profile, env))
-    if server_argv is not None and env.get(PROFILES_ENV) in (str(LOOPBACK_PROFILE), str(UDP_PROFILE)):
-        # The discovery server reads no profile from the environment: it takes its own, in the participants'
+    if env.get(PROFILES_ENV) in (str(LOOPBACK_PROFILE), str(UDP_PROFILE)):
+        # A discovery server reads no profile from the environment: it takes its own, in the participants'
         # file, by flag (above all its socket buffers: it receives every participant's announcements).
-        server_argv += ["-x", f"{SERVER_PROFILE}@{env[PROFILES_ENV]}"]
+        for argv in server_argvs:
+            argv += ["-x", f"{SERVER_PROFILE}@{env[PROFILES_ENV]}"]
     # A fresh key unless one is given (children inherit it; it is never written to disk), or a key file's path.
     try:
         key_env = launch_key_env(env, args.no_auth, args.swarm_key_file)
@@ -243,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     where = f" at {server_address}" if server_address else ""
     print(f"dcc-swarm: {n} agents in {processes} processes, {discovery} discovery{where}; logs in {out / 'logs'}",
           flush=True)
-    launcher.spawn_all(n, files, env, server_argv)
+    launcher.spawn_all(n, files, env, server_argvs)
     try:
         launcher.watch(env)
     finally:
@@ -253,6 +258,8 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(out / "weights", ignore_errors=True)  # the shared weights file (a copy of the policy's)
     summary = summarize(out, launcher.started)
     summary["discovery"] = discovery
+    summary["discovery_servers"] = server_address.split(";") if server_address else []
+    summary["discovery_restarts"] = launcher.discovery_restarts
     summary["respawns"] = launcher.respawns
     if not launcher.failure and not launcher.interrupted and not summary["episodes"] and not args.no_sim:
         launcher.failure = "the simulator ended without running an episode (see " + str(out / "logs" / "sim.log") + ")"

@@ -55,7 +55,7 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
            "lost_after_steps": args.lost_after, "start_timeout_s": args.start_timeout,
            "trace_path": str(out / "trace.jsonl"),
            "result_path": str(out / "sim_results.jsonl"), "instance_path": str(out / "instance.npz"),
-           "wait_for_peers": True, "pose_source": args.pose_source,
+           "wait_for_peers": True, "wait_for_monitor": True, "pose_source": args.pose_source,
            "instance_file": getattr(args, "instance_file", ""), "resolution": getattr(args, "resolution", 1.0),
            "origin_x": getattr(args, "origin", (0.0, 0.0))[0], "origin_y": getattr(args, "origin", (0.0, 0.0))[1]}
     sim.update(shield=args.shield, shield_stall_steps=args.shield_stall_steps,
@@ -64,7 +64,7 @@ def write_params(out: Path, args: argparse.Namespace, n: int) -> dict[str, Path]
                task_seed=args.task_seed)
     monitor = {**defaults[MONITOR], "num_agents": n, "out_dir": str(out),
                "bag_path": str(out / "bag") if args.bag else "", "bag_storage": args.bag_storage,
-               "best_effort": args.best_effort}
+               "best_effort": args.best_effort, "inbox_writers": n - 1 if n <= PRECREATE_MAX_AGENTS else 0}
     agents = {**defaults[AGENTS],
               "policy": str(Path(args.policy).resolve()), "num_agents": n, "comm_mode": args.comm_mode or "",
               "request_timeout_s": args.wait_timeout, "reply_timeout_s": args.wait_timeout,
@@ -118,25 +118,41 @@ def discovery_server_binary() -> str:
     return found
 
 
-def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, list[str] | None]:
-    """(mode, server address HOST:PORT, argv of a server to start or None) for this run."""
+def server_addresses(spec: str) -> list[tuple[str, int]]:
+    """--discovery-server 'HOST:PORT[;HOST:PORT...]' -> [(host, port)]: Fast DDS's list, a server's id its position."""
+    addresses = []
+    for entry in spec.split(";"):
+        host, sep, port = entry.strip().rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"--discovery-server must be HOST:PORT or a ;-separated list of them, got {spec!r}")
+        addresses.append((host, int(port)))
+    return addresses
+
+
+def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, list[list[str]]]:
+    """(mode, ROS_DISCOVERY_SERVER's value, argv of each server to start here) for this run.
+
+    dcc-swarm starts `--discovery-servers` servers (2 by default) and makes every node a client of all of them, so
+    that a node started or respawned while one is down still finds its peers through another."""
     mode = args.discovery
     if mode == "auto":
         mode = "server" if processes > SERVER_ABOVE or args.discovery_server else "simple"
     if mode == "simple":
         if args.discovery_server:
             raise ValueError("--discovery-server needs --discovery server (or auto)")
-        return "simple", "", None
+        return "simple", "", []
     if args.discovery_server:
-        host, sep, port = args.discovery_server.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError(f"--discovery-server must be HOST:PORT, got {args.discovery_server!r}")
-        served = [discovery_server_binary(), "-i", "0", "-l", host, "-p", port] if args.serve_discovery else None
-        return "server", args.discovery_server, served
-    if args.serve_discovery:
+        addresses = server_addresses(args.discovery_server)
+        served = list(enumerate(addresses)) if args.serve_discovery else []
+    elif args.serve_discovery:
         raise ValueError("--serve-discovery needs --discovery-server HOST:PORT (the address to listen on)")
-    port = free_udp_port()
-    return "server", f"127.0.0.1:{port}", [discovery_server_binary(), "-i", "0", "-l", "127.0.0.1", "-p", str(port)]
+    else:
+        if args.discovery_servers < 1:
+            raise ValueError(f"--discovery-servers must be >= 1, got {args.discovery_servers}")
+        addresses = [("127.0.0.1", free_udp_port()) for _ in range(args.discovery_servers)]
+        served = list(enumerate(addresses))
+    argvs = [[discovery_server_binary(), "-i", str(k), "-l", host, "-p", str(port)] for k, (host, port) in served]
+    return "server", ";".join(f"{host}:{port}" for host, port in addresses), argvs
 
 
 def transport_profile(args: argparse.Namespace, n: int) -> Path | None:

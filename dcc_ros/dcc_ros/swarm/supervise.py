@@ -23,6 +23,7 @@ from dcc_ros.swarm.summary import read_start_failure, start_failure_text
 # The discovery server's nice value: one process serves every participant, and among 100+ busy agent processes on
 # 2 cores at the default priority its receive queue stood full (8 MiB, datagrams dropped) while they started.
 SERVER_NICE = -10
+SERVER_MIN_LIFE_S = 2.0  # a discovery server that exits sooner after its start cannot run: the launch fails
 
 
 def _die_with_parent() -> None:
@@ -79,8 +80,10 @@ class Child:
     extra_env: dict[str, str] = field(default_factory=dict)  # this child's own additions to the swarm's env
     zygote: multiprocessing.context.BaseContext | None = None  # set: fork the agent from the warm zygote
     preexec: Callable[[], None] = _die_with_parent  # run in an exec'd child before it starts
+    started_at: float = 0.0  # time.monotonic() of the latest start
 
     def start(self, env: dict[str, str]) -> None:
+        self.started_at = time.monotonic()
         if self.zygote is not None:
             from dcc_ros.zygote import run_agent
 
@@ -115,7 +118,8 @@ class Launcher:
         self.interrupted = False
         self.failure: str | None = None
         self.episode_started = False
-        self.discovery_server: Child | None = None  # this run's Fast DDS discovery server, if it started one
+        self.discovery_servers: list[Child] = []  # the Fast DDS discovery servers this run started
+        self.discovery_restarts: list[dict] = []  # a server that died, started again: which, and its exit
         self.sim_child: Child | None = None  # None: the simulator runs on another host (--no-sim)
         self.ended_episodes: set[int] = set()  # episodes the simulator's status reported ended
         self.sim_aborted = False
@@ -124,15 +128,15 @@ class Launcher:
         # simulator may never see it lost; the launcher records each death and restart here.
         self.respawns: list[dict] = []
 
-    def spawn_all(self, n: int, files: dict[str, Path], env: dict[str, str], server_argv: list[str] | None = None
-                  ) -> None:
+    def spawn_all(self, n: int, files: dict[str, Path], env: dict[str, str],
+                  server_argvs: list[list[str]] = ()) -> None:
         py = sys.executable
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        if server_argv is not None:
-            self.discovery_server = Child("discovery_server", server_argv, logs / "discovery_server.log",
-                                          preexec=_server_preexec)
-            self.discovery_server.start(env)
+        for k, argv in enumerate(server_argvs):  # the first keeps the single server's log name
+            name = "discovery_server" + (f"_{k}" if k else "")
+            self.discovery_servers.append(Child(name, argv, logs / f"{name}.log", preexec=_server_preexec))
+            self.discovery_servers[-1].start(env)
         # With a discovery server, the monitor is a super client: it learns every endpoint, as `ros2 bag` would.
         monitor_env = {SUPER_CLIENT_ENV: "TRUE"} if env.get(DISCOVERY_ENV) else {}
         if not self.args.no_sim:
@@ -211,9 +215,7 @@ class Launcher:
             while not self.interrupted:
                 executor.spin_once(timeout_sec=0.1)
                 progress.tick()
-                if self.discovery_server is not None and not self.discovery_server.alive():
-                    self.failure = (f"the discovery server failed (exit {self.discovery_server.proc.returncode}): "
-                                    f"{self.discovery_server.last_line()}")
+                if not self.keep_discovery_servers(env):
                     return
                 sim = self.sim_child
                 if sim is None:  # the simulator runs elsewhere: its status says when the run ends
@@ -251,11 +253,26 @@ class Launcher:
             node.destroy_node()
             rclpy.try_shutdown()
 
+    def keep_discovery_servers(self, env: dict[str, str]) -> bool:
+        """Start again a discovery server that died (the others served meanwhile); False, with the failure set,
+        when one cannot run at all (it died within SERVER_MIN_LIFE_S of its start, e.g. its port is taken)."""
+        for server in self.discovery_servers:
+            if server.alive():
+                continue
+            code = server.proc.returncode
+            if time.monotonic() - server.started_at < SERVER_MIN_LIFE_S:
+                self.failure = f"the {server.name.replace('_', ' ')} failed (exit {code}): {server.last_line()}"
+                return False
+            print(f"restarting {server.name} (exit {code})", flush=True)
+            self.discovery_restarts.append({"process": server.name, "exit": code, "step": self.last_step})
+            server.restarts += 1
+            server.start(env)
+        return True
+
     def stop_all(self, grace_s: float = 5.0) -> None:
         # The monitor last, so it counts every message the agents still send.
         order = [c for c in self.children if c.agent_ids] + [c for c in self.children if not c.agent_ids]
-        server = [self.discovery_server] if self.discovery_server is not None else []
-        for batch in (order[:-2], order[-2:], server):  # the discovery server after everyone it serves
+        for batch in (order[:-2], order[-2:], self.discovery_servers):  # the servers after everyone they serve
             for child in batch:
                 if child.alive():
                     child.proc.send_signal(signal.SIGINT)
