@@ -762,9 +762,14 @@ class Soak:
             t = np.array([p[0] for p in pts]) / 3600.0
             m = np.array([p[1] for p in pts])
             slope = float(np.polyfit(t, m, 1)[0])
+            half = len(t) // 2  # a growth that levels off (buffers filling up) shows a smaller late slope
+            late = float(np.polyfit(t[half:], m[half:], 1)[0]) if len(t) - half >= 3 else slope
+            every = max(1, len(pts) // 60)  # the series itself, about 60 points, for a look at its shape
             series.append({"process": self.rss_name[pid], "pid": pid, "span_s": round(pts[-1][0] - pts[0][0], 1),
                            "rss_mib_first": round(m[0], 1), "rss_mib_last": round(m[-1], 1),
-                           "growth_mib_per_hour": round(slope, 2)})
+                           "growth_mib_per_hour": round(slope, 2),
+                           "growth_second_half_mib_per_hour": round(late, 2),
+                           "samples": [[round(pt[0], 1), round(pt[1], 2)] for pt in pts[::every]]})
         series.sort(key=lambda s: -s["growth_mib_per_hour"])
         return (series[0]["growth_mib_per_hour"] if series else 0.0), series
 

@@ -324,7 +324,8 @@ class MonitorNode(Node):
                             replies=c.replies, messages=c.messages, bytes=c.bytes)
             out.requester_ids = [p[0] for p in c.pairs]
             out.receiver_ids = [p[1] for p in c.pairs]
-            self.stats_pub.publish(out)
+            if self.context.ok():  # the last flush, after Ctrl-C shut the context down, only writes the files
+                self.stats_pub.publish(out)
 
     def write_summary(self) -> None:
         """monitor_summary.json: totals, per-episode counts, and which episodes are closed (fully counted)."""

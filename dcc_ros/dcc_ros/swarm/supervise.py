@@ -20,8 +20,9 @@ from dcc_ros.progress import EpisodeProgress
 from dcc_ros.swarm.plan import DISCOVERY_ENV, SUPER_CLIENT_ENV, agents_here
 from dcc_ros.swarm.summary import read_start_failure, start_failure_text
 
-# The discovery server's nice value: one process serves every participant, and among 100+ busy agent processes on
-# 2 cores at the default priority its receive queue stood full (8 MiB, datagrams dropped) while they started.
+# The nice value of the processes that serve every participant, the discovery servers and the monitor: among 100+
+# busy agent processes on 2 cores at the default priority a server's receive queue stood full (8 MiB, datagrams
+# dropped) while they started.
 SERVER_NICE = -10
 SERVER_MIN_LIFE_S = 2.0  # a discovery server that exits sooner after its start cannot run: the launch fails
 
@@ -33,7 +34,8 @@ def _die_with_parent() -> None:
 
 
 def _server_preexec() -> None:
-    """preexec_fn of the discovery server: as `_die_with_parent`, and ahead of the agents on the CPU where allowed."""
+    """preexec_fn of a discovery server or the monitor: as `_die_with_parent`, and ahead of the agents on the CPU
+    where allowed."""
     _die_with_parent()
     try:
         os.setpriority(os.PRIO_PROCESS, 0, SERVER_NICE)
@@ -140,9 +142,11 @@ class Launcher:
         # With a discovery server, the monitor is a super client: it learns every endpoint, as `ros2 bag` would.
         monitor_env = {SUPER_CLIENT_ENV: "TRUE"} if env.get(DISCOVERY_ENV) else {}
         if not self.args.no_sim:
+            # Ahead of the agents on the CPU too: it takes every agent's messages, and at its share among 32
+            # busy agent processes on 2 cores it fell behind the swarm by whole episodes.
             self.children.append(Child("dcc_monitor", [py, "-m", "dcc_ros.monitor_node", "--ros-args",
                                                        "--params-file", str(files["dcc_monitor"])],
-                                       logs / "monitor.log", extra_env=monitor_env))
+                                       logs / "monitor.log", extra_env=monitor_env, preexec=_server_preexec))
         if self.args.fake_robots and not self.args.no_sim:
             self.children.append(Child("dcc_fake_robots", [py, "-m", "dcc_ros.fake_robots", "--ros-args",
                                                            "--params-file", str(files["dcc_fake_robots"])],
