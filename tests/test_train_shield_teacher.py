@@ -164,6 +164,32 @@ def test_a_short_run_validates_probes_and_resumes_with_its_history(tmp_path: Pat
     assert torch.equal(resumed.guard.probe_start[0], trainer.guard.probe_start[0])
 
 
+def test_the_margin_loss_leaves_actions_the_learner_already_takes_alone(tmp_path: Path):
+    """With labels the learner already takes, DQfD's margin loss is zero and moves no weight, where the
+    cross-entropy at T=0.1 still pushes (it widens the gaps the Q-learning stage set)."""
+    from dcc_core.train.common import to_tensors, unroll
+    from dcc_core.train.shield_teacher import _loss
+
+    trainer = run(_config(False, total_updates=2), tmp_path, init_from=Path("models/train_checkpoint.pt"))
+    net = trainer.net
+    net.train()
+    batch = trainer.dataset.sample(4, trainer.config.seq_len)
+    with torch.no_grad():
+        greedy = unroll(net, to_tensors(batch)).argmax(-1).numpy()
+    batch.labels = np.where(batch.labels >= 0, greedy, batch.labels)
+
+    def grad_norm(margin: float) -> tuple[float, float]:
+        net.zero_grad(set_to_none=False)
+        loss, _ = _loss(net, batch, 0.1, 0.0, margin)
+        loss.backward()
+        return loss.item(), math.sqrt(sum(float((p.grad ** 2).sum()) for p in net.parameters() if p.grad is not None))
+
+    margin_value, margin_grad = grad_norm(1e-6)
+    ce_value, ce_grad = grad_norm(0.0)
+    assert margin_value == 0.0 and margin_grad == 0.0
+    assert ce_value > 0.0 and ce_grad > 0.0
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--guard-val-every", "10", "--guard-val-sets", "data/testsets/40length_32agents_0.3density.pth.gz"],
      "--guard-val-sets must name files under data/validation"),

@@ -84,6 +84,9 @@ class ShieldTeacherConfig:
     rescue_steps: int = 16
     rescue_iterations: int = 4000
     label_on_goal: bool = False  # also label agents standing on their goals (by default only off-goal agents)
+    # > 0: both streams' imitation term is DQfD's large-margin loss with this margin instead of the cross-entropy
+    # (zero where the label already leads by the margin), so imitating moves only the actions it disagrees with.
+    margin: float = 0.0
 
 
 @dataclass

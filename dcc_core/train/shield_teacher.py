@@ -38,6 +38,7 @@ from dcc_core.train.common import (
     _EnvSlot,
     imitation_loss,
     load_checkpoint,
+    margin_loss,
     save_atomic,
     to_tensors,
     train_loop,
@@ -136,19 +137,27 @@ class ShieldCollector(Collector):
         return labels
 
 
-def _loss(net: torch.nn.Module, batch: SequenceBatch, temperature: float,
-          premessage_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
-    """Cross-entropy on Q / temperature (plus the pre-message term) over one stream's batch, and its accuracies."""
+def _loss(net: torch.nn.Module, batch: SequenceBatch, temperature: float, premessage_weight: float,
+          margin: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """Cross-entropy on Q / temperature, or with ``margin`` > 0 DQfD's large-margin loss (zero where the label
+    already leads by the margin: it moves only the actions it disagrees with, and leaves the Q gaps the
+    Q-learning stage shaped elsewhere), plus the pre-message term, over one stream's batch; and its accuracies."""
     tb: TensorBatch = to_tensors(batch)
     learned = tb.learn[:, :, None] & tb.agent_mask[:, None, :]
     if premessage_weight > 0:
         q, q_pre = unroll(net, tb, premessage=True)
     else:
         q, q_pre = unroll(net, tb), None
-    loss, _ = imitation_loss(q, tb.labels, learned, temperature)
+
+    def imitate(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if margin > 0:
+            return margin_loss(values, tb.labels, learned, margin)
+        return imitation_loss(values, tb.labels, learned, temperature)
+
+    loss, _ = imitate(q)
     stats = accuracies(q.detach(), tb)
     if q_pre is not None:
-        pre_loss, mask = imitation_loss(q_pre, tb.labels, learned, temperature)
+        pre_loss, mask = imitate(q_pre)
         loss = loss + premessage_weight * pre_loss
         stats["premessage_accuracy"] = float((q_pre.detach()[mask].argmax(-1) == tb.labels[mask]).float().mean())
     return loss, stats
@@ -219,7 +228,8 @@ class ShieldTeacherTrainer(ImitationTrainer):
         for name, dataset, count in parts:
             if count == 0:
                 continue
-            loss, stats = _loss(self.net, dataset.sample(count, c.seq_len), c.temperature, c.premessage_weight)
+            loss, stats = _loss(self.net, dataset.sample(count, c.seq_len), c.temperature, c.premessage_weight,
+                                c.shield.margin)
             total = total + loss * (count / c.batch_size)  # each stream weighs as its share of the batch
             metrics[f"loss_{name}"] = float(loss.detach())
             metrics.update({f"{k}_{name}": v for k, v in stats.items()})

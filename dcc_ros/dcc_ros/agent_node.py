@@ -78,6 +78,7 @@ from .wire import MESSAGE_SIZE, AgentObservation
 ProtocolMessage = wire.WireRequest | wire.WireReply
 
 FAULT_CONTROL_ENV = "DCC_FAULT_CONTROL"  # a file of loss and delay to apply now (scripts/soak.py writes it)
+READY_REPORT_S = 15.0  # a start barrier still waiting after this long logs, once, which writers lack readers
 
 
 class Phase(Enum):
@@ -235,6 +236,7 @@ class AgentNode(Node):
                                      raw=True)
         self.ready_pub = self.create_publisher(Bool, ready_topic(agent_id), LATCHED_QOS)
         self.inbox_readers = config.inbox_readers
+        self.ready_since, self.ready_reported = time.monotonic(), False
         self.ready_timer = self.create_timer(0.2, self.check_ready)
         # One periodic watchdog bounds every wait against a deadline held here: re-arming a one-shot timer
         # twice per step woke the executor's timer thread twice per step; the watchdog wakes a few times
@@ -299,11 +301,19 @@ class AgentNode(Node):
 
     def check_ready(self) -> None:
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
-        if self.action_pub.get_subscription_count() < 1:
+        if not self.context.ok():  # shutting down
             return
-        for box in (*self.request_out.values(), *self.reply_out.values(), *self.shield_out.values()):
-            if box.publisher.get_subscription_count() < self.inbox_readers:
-                return
+        short = [] if self.action_pub.get_subscription_count() >= 1 else [self.action_pub.topic_name]
+        short += [box.publisher.topic_name
+                  for box in (*self.request_out.values(), *self.reply_out.values(), *self.shield_out.values())
+                  if box.publisher.get_subscription_count() < self.inbox_readers]
+        if short:
+            waited = time.monotonic() - self.ready_since
+            if waited > READY_REPORT_S and not self.ready_reported:  # say once what a slow start waits for
+                self.ready_reported = True
+                self.get_logger().warning(f"after {waited:.0f}s {len(short)} writers still lack their readers "
+                                          f"(first: {', '.join(short[:4])})")
+            return
         self.ready_timer.cancel()
         self.ready_pub.publish(Bool(data=True))
         # Its time stamp marks one phase of the swarm's start.
