@@ -910,7 +910,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--discovery-kills", type=int, default=3, help="discovery-server kills, evenly spread")
     ap.add_argument("--launcher-kills", type=int, default=2, help="SIGKILLs of the agents' launcher, evenly spread")
     ap.add_argument("--kinds", nargs="+", choices=KINDS, default=KINDS, help="the fault kinds to apply")
-    ap.add_argument("--settle", type=float, default=30.0, help="no fault in the last this many seconds")
+    ap.add_argument("--settle", type=float, default=75.0,
+                    help="no fault in the last this many seconds (above the slowest bound: the last is judged)")
     ap.add_argument("--start-timeout", type=float, default=300.0)
     ap.add_argument("--domain", type=int, default=60, help="ROS_DOMAIN_ID of the run")
     ap.add_argument("--rss-every", type=float, default=10.0, help="seconds between RSS samples")

@@ -197,8 +197,13 @@ def run(args: argparse.Namespace) -> int:
             return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("trace.jsonl", "sim_results.jsonl", "comm_steps.jsonl", "summary.json", "monitor_summary.json"):
+    # A run into the folder of an earlier one replaces that run's outputs (its bag included: the writer refuses to
+    # overwrite one).
+    for stale in ("trace.jsonl", "sim_results.jsonl", "comm_steps.jsonl", "summary.json", "monitor_summary.json",
+                  "comm_pairs.csv"):
         (out / stale).unlink(missing_ok=True)
+    if args.bag and not args.no_sim:
+        shutil.rmtree(out / "bag", ignore_errors=True)
     for old_log in (out / "logs").glob("*.log"):
         old_log.unlink()
     try:
