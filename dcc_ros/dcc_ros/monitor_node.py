@@ -188,7 +188,7 @@ class MonitorNode(Node):
         self.ready_timer.cancel()
         self.is_ready = True
         self.ready_pub.publish(Bool(data=True))
-        self.get_logger().info(f"ready: every inbox writer matched after {now - self.started:.1f}s "
+        self.get_logger().info(f"ready after {now - self.started:.1f}s: counting from here on "
                                f"({self.rejected['before-ready']} earlier messages not counted)")
 
     def _counts(self, episode: int, step: int) -> StepCounts:
