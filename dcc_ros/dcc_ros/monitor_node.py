@@ -163,20 +163,16 @@ class MonitorNode(Node):
         self.ready_pub.publish(Bool(data=False))
         self.ready_timer = self.create_timer(0.2, self.check_ready)
 
-    def unmatched_inboxes(self) -> list[str]:
-        """Inbox topics with fewer matched writers than expected or than the graph lists."""
-        missing = []
-        for sub in self.inbox_subs:
-            expected = max(self.inbox_writers if not sub.topic_name.endswith("/shield") else 0,
-                           self.count_publishers(sub.topic_name))
-            if sub.get_publisher_count() < expected:
-                missing.append(sub.topic_name)
-        return missing
-
     def check_ready(self) -> None:
         now = time.monotonic()
-        missing = self.unmatched_inboxes()
-        matched = sum(sub.get_publisher_count() for sub in self.inbox_subs)
+        # One pass over the inboxes: those with fewer matched writers than expected or than the graph lists.
+        matched, missing = 0, []
+        for sub in self.inbox_subs:
+            count = sub.get_publisher_count()
+            matched += count
+            expected = self.inbox_writers if not sub.topic_name.endswith("/shield") else 0
+            if count < max(expected, self.count_publishers(sub.topic_name)):
+                missing.append(sub.topic_name)
         if matched != self.matched_writers:  # a writer matched just now replays its history next: wait for it
             self.matched_writers, self.last_arrival = matched, now
         settled = self.joined_running or now - self.last_arrival >= READY_QUIET_S
