@@ -16,10 +16,12 @@ INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH, reli
 # Readers of latched topics (observations): late joiners still get the latest, floods do not displace it.
 LATCHED_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# Protocol writers keep one sample per step of a whole 40x40 episode (256 steps): a reader matched late (the
-# monitor, when a 64-agent swarm creates its publishers mid-episode and discovery takes many steps) still
-# receives every message the writer sent.
-WRITER_DEPTH = 256
+# Protocol writers keep 32 samples (32 steps of requests or replies to one peer): enough for a reader matched a
+# few steps late (a 64-agent swarm creates its publishers to new neighbours mid-episode; discovery takes a few
+# steps) to still receive every message. Not more: the history is allocated as it fills and kept, 3 writers per
+# peer x depth x ~1.1 KB per agent process (256 samples made an agent grow ~30 MiB over its first hours), and a
+# restarted monitor is sent every writer's history again before it can count.
+WRITER_DEPTH = 32
 WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=WRITER_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 BEST_EFFORT_INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH,
