@@ -207,12 +207,16 @@ class MonitorNode(Node):
             self.malformed += 1
             return None
 
+    def _before_ready(self) -> bool:
+        """Arrivals before ready are history replayed to a new reader: not counted, decoded or recorded."""
+        if self.is_ready:
+            return False
+        self.last_arrival = time.monotonic()
+        self.rejected["before-ready"] += 1
+        return True
+
     def _genuine(self, kind: str, msg) -> bool:  # noqa: ANN001
         """Signed by a swarm member, not a repeated delivery, and sent for an episode the monitor counts."""
-        if not self.is_ready:
-            self.last_arrival = time.monotonic()
-            self.rejected["before-ready"] += 1
-            return False
         if not wire.mac_ok(self.key, msg.signed, msg.mac):
             self.rejected[bad_mac_kind(kind, self.key)] += 1
             return False
@@ -250,6 +254,8 @@ class MonitorNode(Node):
 
     def on_shield(self, data: bytes) -> None:
         """The distributed shield's messages: counted apart from DCC's request and reply rounds."""
+        if self._before_ready():
+            return
         try:
             msg = wire.decode_shield(data)
         except wire.WireError:
@@ -262,6 +268,8 @@ class MonitorNode(Node):
 
     def _intake(self, topic: str, data: bytes, msg_type: type, kind: str):  # noqa: ANN202
         """Decode a protocol message; if it is genuine, count its bytes (per step and per pair) and return it."""
+        if self._before_ready():
+            return None
         msg = self._decode(topic, data, msg_type)
         if msg is None or not self._genuine(kind, msg):
             return None

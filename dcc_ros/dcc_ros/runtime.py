@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import cProfile
+import ctypes
 import os
 import sys
 import time
@@ -35,8 +36,23 @@ def make_executor(kind: str) -> Executor:
 PROFILE_ENV = "DCC_PROFILE_DIR"
 
 
+# glibc keeps the pages a process freed between live blocks of its heap resident: a node that runs for hours
+# (messages of every size allocated and freed from several threads) grows by that fragmentation, though its
+# live memory does not. Every TRIM_EVERY_S the spin loop gives those pages back (malloc_trim; not glibc: no-op).
+TRIM_EVERY_S = 30.0
+
+
+def heap_trimmer() -> Callable[[], None]:
+    try:
+        trim = ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return lambda: None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return lambda: trim(0)
+
+
 def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True, period_s: float = 0.1) -> None:
-    """Spin until shutdown (Ctrl-C, SIGTERM) or until `keep_going()` is false.
+    """Spin until shutdown (Ctrl-C, SIGTERM) or until `keep_going()` is false; trim the heap every TRIM_EVERY_S.
 
     A loop of bounded `spin_once` calls rather than `spin()`: the EventsExecutor's `spin()` of rclpy 7.1 does not
     return after a shutdown from a signal handler (it busy-loops), `spin_once` does.
@@ -45,9 +61,13 @@ def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True
     profiler = cProfile.Profile(time.thread_time) if profile_dir else None  # CPU time of this thread
     if profiler is not None:
         profiler.enable()
+    trim, next_trim = heap_trimmer(), time.monotonic() + TRIM_EVERY_S
     try:
         while rclpy.ok() and keep_going():
             executor.spin_once(timeout_sec=period_s)
+            if time.monotonic() >= next_trim:
+                trim()
+                next_trim = time.monotonic() + TRIM_EVERY_S
     finally:
         if profiler is not None:
             profiler.disable()
