@@ -169,6 +169,51 @@ def test_swarm_discovery_has_no_single_point_of_failure(lively_policy: Path, eig
            timeouts=summary["timeouts"])
 
 
+def respawned_agent_matches(out: Path, agent: int, timeout: float = 60) -> bool:
+    log = out / "logs" / f"dcc_agent_{agent}.log"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
+        time.sleep(0.2)
+    return log.read_text().count("endpoints matched") == 2
+
+
+def test_agent_respawned_after_both_discovery_servers_restarted_rejoins(lively_policy: Path, eight_agents: Path,
+                                                                       ros_env: dict[str, str],
+                                                                       tmp_path: Path) -> None:
+    """Each server SIGKILLed in turn and started again by the launcher: the clients announce themselves to the
+    fresh servers, so an agent respawned afterwards still finds all its peers."""
+    out = tmp_path / "o"
+    proc = subprocess.Popen(swarm_command(lively_policy, eight_agents, out, "--max-steps", "100000", *FAST,
+                                          "--respawn", "--discovery", "server"), env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    trace = out / "trace.jsonl"
+    try:
+        wait_for_steps(trace, 6)
+        for k in (1, 0):
+            killed = discovery_server(proc, k)
+            killed.send_signal(signal.SIGKILL)
+            killed.wait(timeout=10)
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                try:
+                    if discovery_server(proc, k).pid != killed.pid:
+                        break
+                except (AssertionError, psutil.Error):
+                    pass
+                time.sleep(0.2)
+            time.sleep(3.0)  # the fresh server takes the clients' announcements
+        agent_process(proc, 5).send_signal(signal.SIGKILL)
+        assert respawned_agent_matches(out, 5), "the agent respawned after both restarts found its peers"
+        rejoined_at = sum(1 for _ in trace.open())
+        wait_for_steps(trace, rejoined_at + 5)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, output
+    records = read_trace(trace)
+    assert any(rec["actions"][5] != 4 for rec in records[rejoined_at:]), "the respawned agent acts again"
+
+
 def test_restarted_simulator_starts_a_new_episode(lively_policy: Path, eight_agents: Path,
                                                   ros_env: dict[str, str], tmp_path: Path) -> None:
     """Agents outlive a simulator restart: new episode id, fresh hidden state, nothing from the old one."""

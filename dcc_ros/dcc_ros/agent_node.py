@@ -20,6 +20,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -79,6 +80,7 @@ ProtocolMessage = wire.WireRequest | wire.WireReply
 
 FAULT_CONTROL_ENV = "DCC_FAULT_CONTROL"  # a file of loss and delay to apply now (scripts/soak.py writes it)
 READY_REPORT_S = 15.0  # a start barrier still waiting after this long logs, once, which writers lack readers
+DELAY_TICK_S = 0.01  # how often injected delays are checked while messages wait
 
 
 class Phase(Enum):
@@ -201,6 +203,11 @@ class AgentNode(Node):
             raise ValueError("inject_drop_rate must be in [0, 1) and inject_delay_s >= 0")
         self.inject_rng = np.random.default_rng([config.inject_seed, agent_id])
         self.injected = 0
+        # Delayed messages wait here, in arrival order, for one timer that runs only while any wait (one timer per
+        # message would pile up thousands of timers in a burst).
+        self.delayed: deque[tuple[float, Callable[[bytes], None], bytes]] = deque()
+        self.delay_timer = self.create_timer(DELAY_TICK_S, self.deliver_delayed)
+        self.delay_timer.cancel()
         # Loss and delay that change while the agent runs (a soak's bursts): the JSON file {"drop_rate", "delay_s"}
         # that DCC_FAULT_CONTROL names, read again whenever it changes. Nothing is read unless it is set.
         self.fault_control = os.environ.get(FAULT_CONTROL_ENV, "")
@@ -288,16 +295,19 @@ class AgentNode(Node):
             self.injected += 1
             return
         if self.delay_s:
-            timer = None
-
-            def deliver() -> None:
-                timer.cancel()
-                self.destroy_timer(timer)
-                handler(msg)
-
-            timer = self.create_timer(self.delay_s, deliver)
+            if not self.delayed:
+                self.delay_timer.reset()
+            self.delayed.append((time.monotonic() + self.delay_s, handler, msg))
             return
         handler(msg)
+
+    def deliver_delayed(self) -> None:
+        now = time.monotonic()
+        while self.delayed and self.delayed[0][0] <= now:
+            _, handler, msg = self.delayed.popleft()
+            handler(msg)
+        if not self.delayed:
+            self.delay_timer.cancel()
 
     def check_ready(self) -> None:
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
