@@ -158,6 +158,7 @@ class MonitorNode(Node):
         self.started = time.monotonic()
         self.last_arrival = self.started
         self.matched_writers = 0
+        self.listed_writers, self.graph_changed = 0, self.started
         self.joined_running = False  # the status says an episode runs: the swarm will not go quiet for us
         self.ready_pub = self.create_publisher(Bool, MONITOR_READY_TOPIC, LATCHED_QOS)
         self.ready_pub.publish(Bool(data=False))
@@ -166,16 +167,25 @@ class MonitorNode(Node):
     def check_ready(self) -> None:
         now = time.monotonic()
         # One pass over the inboxes: those with fewer matched writers than expected or than the graph lists.
-        matched, missing = 0, []
+        # An inbox whose agent's own reader is not discovered yet belongs to a participant discovery has not
+        # brought in: its writers to the other inboxes are not listed yet either (a restarted monitor at 64 agents
+        # lists them over minutes), so "all listed writers matched" would hold too early.
+        matched, listed, missing = 0, 0, []
         for sub in self.inbox_subs:
             count = sub.get_publisher_count()
             matched += count
-            expected = self.inbox_writers if not sub.topic_name.endswith("/shield") else 0
-            if count < max(expected, self.count_publishers(sub.topic_name)):
+            shield = sub.topic_name.endswith("/shield")
+            expected = self.inbox_writers if not shield else 0
+            writers = self.count_publishers(sub.topic_name)
+            listed += writers
+            if count < max(expected, writers) or (not shield and self.count_subscribers(sub.topic_name) < 2):
                 missing.append(sub.topic_name)
         if matched != self.matched_writers:  # a writer matched just now replays its history next: wait for it
             self.matched_writers, self.last_arrival = matched, now
-        settled = self.joined_running or now - self.last_arrival >= READY_QUIET_S
+        if listed != self.listed_writers:  # discovery still brings in endpoints
+            self.listed_writers, self.graph_changed = listed, now
+        settled = (self.joined_running or now - self.last_arrival >= READY_QUIET_S) and (
+            now - self.graph_changed >= READY_QUIET_S)
         if (missing or not settled) and now - self.started < READY_MAX_S:
             return
         if missing:
