@@ -126,6 +126,19 @@ def discovery_server(launcher: subprocess.Popen, k: int) -> psutil.Process:
     raise AssertionError(f"no discovery server {k}")
 
 
+def restarted_server(launcher: subprocess.Popen, k: int, old_pid: int, timeout: float = 30) -> bool:
+    """Server k runs again in a new process (the launcher waits out the clients' lease on the dead one first)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if discovery_server(launcher, k).pid != old_pid:
+                return True
+        except (AssertionError, psutil.Error):
+            pass
+        time.sleep(0.2)
+    return False
+
+
 def test_swarm_discovery_has_no_single_point_of_failure(lively_policy: Path, eight_agents: Path,
                                                         ros_env: dict[str, str], tmp_path: Path) -> None:
     """dcc-swarm runs two discovery servers: an agent respawned while one is frozen rejoins through the other,
@@ -152,8 +165,7 @@ def test_swarm_discovery_has_no_single_point_of_failure(lively_policy: Path, eig
     killed = discovery_server(proc, 1)
     killed.send_signal(signal.SIGKILL)
     killed.wait(timeout=10)
-    time.sleep(1.0)
-    assert discovery_server(proc, 1).pid != killed.pid, "the launcher started server 1 again"
+    assert restarted_server(proc, 1, killed.pid), "the launcher started server 1 again"
     stepped = sum(1 for _ in trace.open())
     wait_for_steps(trace, stepped + 5)
     proc.send_signal(signal.SIGINT)
@@ -193,25 +205,25 @@ def test_agent_respawned_after_both_discovery_servers_restarted_rejoins(lively_p
             killed = discovery_server(proc, k)
             killed.send_signal(signal.SIGKILL)
             killed.wait(timeout=10)
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:
-                try:
-                    if discovery_server(proc, k).pid != killed.pid:
-                        break
-                except (AssertionError, psutil.Error):
-                    pass
-                time.sleep(0.2)
+            assert restarted_server(proc, k, killed.pid), f"the launcher started server {k} again"
             time.sleep(3.0)  # the fresh server takes the clients' announcements
         agent_process(proc, 5).send_signal(signal.SIGKILL)
         assert respawned_agent_matches(out, 5), "the agent respawned after both restarts found its peers"
         rejoined_at = sum(1 for _ in trace.open())
-        wait_for_steps(trace, rejoined_at + 5)
+        # It acts again (a lost agent's missing action is a stay): steps are fast here, so wait for a move.
+        def moved() -> bool:
+            lines = [line for line in trace.read_text().splitlines(keepends=True)[rejoined_at:] if line.endswith("\n")]
+            return any(json.loads(line)["actions"][5] != 4 for line in lines)
+
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not moved():
+            time.sleep(0.5)
+        acted = moved()
     finally:
         proc.send_signal(signal.SIGINT)
         output, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, output
-    records = read_trace(trace)
-    assert any(rec["actions"][5] != 4 for rec in records[rejoined_at:]), "the respawned agent acts again"
+    assert acted, "the respawned agent acts again"
 
 
 def test_restarted_simulator_starts_a_new_episode(lively_policy: Path, eight_agents: Path,

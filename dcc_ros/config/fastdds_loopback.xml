@@ -50,6 +50,11 @@
       <builtin>
         <discovery_config>
           <discoveryProtocol>SERVER</discoveryProtocol>
+          <!-- A short lease: a SIGKILLed server is seen gone within 4 s, so a server started again after that
+               (dcc-swarm waits SERVER_RESTART_AFTER_S) is a new participant to every client. Restarted within the
+               lease, with the same GUID and its sequence numbers from 1 again, its news would be dropped as old. -->
+          <leaseDuration><sec>4</sec></leaseDuration>
+          <leaseAnnouncement><sec>1</sec></leaseAnnouncement>
         </discovery_config>
       </builtin>
     </rtps>

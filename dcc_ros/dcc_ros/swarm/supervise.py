@@ -25,6 +25,9 @@ from dcc_ros.swarm.summary import read_start_failure, start_failure_text
 # dropped) while they started.
 SERVER_NICE = -10
 SERVER_MIN_LIFE_S = 2.0  # a discovery server that exits sooner after its start cannot run: the launch fails
+# A dead server is started again only after its clients' lease on it (4 s, config/fastdds_*.xml) ran out: back
+# sooner, with the same GUID, the clients would take it for the old one and drop its announcements.
+SERVER_RESTART_AFTER_S = 6.0
 
 
 def _die_with_parent() -> None:
@@ -83,6 +86,7 @@ class Child:
     zygote: multiprocessing.context.BaseContext | None = None  # set: fork the agent from the warm zygote
     preexec: Callable[[], None] = _die_with_parent  # run in an exec'd child before it starts
     started_at: float = 0.0  # time.monotonic() of the latest start
+    died_at: float | None = None  # when the launcher first saw it dead (a discovery server waits to restart)
 
     def start(self, env: dict[str, str]) -> None:
         self.started_at = time.monotonic()
@@ -262,11 +266,16 @@ class Launcher:
         when one cannot run at all (it died within SERVER_MIN_LIFE_S of its start, e.g. its port is taken)."""
         for server in self.discovery_servers:
             if server.alive():
+                server.died_at = None
                 continue
             code = server.proc.returncode
             if time.monotonic() - server.started_at < SERVER_MIN_LIFE_S:
                 self.failure = f"the {server.name.replace('_', ' ')} failed (exit {code}): {server.last_line()}"
                 return False
+            if server.died_at is None:
+                server.died_at = time.monotonic()
+            if time.monotonic() - server.died_at < SERVER_RESTART_AFTER_S:  # until every client saw it gone
+                continue
             print(f"restarting {server.name} (exit {code})", flush=True)
             self.discovery_restarts.append({"process": server.name, "exit": code, "step": self.last_step})
             server.restarts += 1
