@@ -126,6 +126,14 @@ def discovery_server(launcher: subprocess.Popen, k: int) -> psutil.Process:
     raise AssertionError(f"no discovery server {k}")
 
 
+def respawned_agent_matches(out: Path, agent: int, timeout: float = 60) -> bool:
+    log = out / "logs" / f"dcc_agent_{agent}.log"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
+        time.sleep(0.2)
+    return log.read_text().count("endpoints matched") == 2
+
+
 def restarted_server(launcher: subprocess.Popen, k: int, old_pid: int, timeout: float = 30) -> bool:
     """Server k runs again in a new process (the launcher waits out the clients' lease on the dead one first)."""
     deadline = time.monotonic() + timeout
@@ -153,11 +161,7 @@ def test_swarm_discovery_has_no_single_point_of_failure(lively_policy: Path, eig
     frozen.suspend()  # alive to the launcher, deaf to everyone: only server 1 answers
     try:
         agent_process(proc, 3).send_signal(signal.SIGKILL)
-        log = out / "logs" / "dcc_agent_3.log"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
-            time.sleep(0.2)
-        assert log.read_text().count("endpoints matched") == 2, "the respawned agent found its peers"
+        assert respawned_agent_matches(out, 3, timeout=120), "the respawned agent found its peers"
         rejoined_at = sum(1 for _ in trace.open())
         wait_for_steps(trace, rejoined_at + 5)
     finally:
@@ -179,14 +183,6 @@ def test_swarm_discovery_has_no_single_point_of_failure(lively_policy: Path, eig
     assert any(rec["actions"][3] != 4 for rec in records[rejoined_at:]), "the respawned agent acts again"
     report("discovery server frozen, agent respawned; other server killed", steps=summary["steps"],
            timeouts=summary["timeouts"])
-
-
-def respawned_agent_matches(out: Path, agent: int, timeout: float = 60) -> bool:
-    log = out / "logs" / f"dcc_agent_{agent}.log"
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and log.read_text().count("endpoints matched") < 2:
-        time.sleep(0.2)
-    return log.read_text().count("endpoints matched") == 2
 
 
 def test_agent_respawned_after_both_discovery_servers_restarted_rejoins(lively_policy: Path, eight_agents: Path,

@@ -89,7 +89,7 @@ class Child:
     died_at: float | None = None  # when the launcher first saw it dead (a discovery server waits to restart)
 
     def start(self, env: dict[str, str]) -> None:
-        self.started_at = time.monotonic()
+        self.started_at, self.died_at = time.monotonic(), None
         if self.zygote is not None:
             from dcc_ros.zygote import run_agent
 
@@ -266,7 +266,6 @@ class Launcher:
         when one cannot run at all (it died within SERVER_MIN_LIFE_S of its start, e.g. its port is taken)."""
         for server in self.discovery_servers:
             if server.alive():
-                server.died_at = None
                 continue
             code = server.proc.returncode
             if time.monotonic() - server.started_at < SERVER_MIN_LIFE_S:
