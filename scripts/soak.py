@@ -67,7 +67,6 @@ SCHEDULED = {"discovery_kill": 0.3, "launcher_kill": 0.6}
 KINDS = ["agent_kill", "agent_stop", "sim_restart", "monitor_restart", "discovery_kill", "launcher_kill", "loss",
          "delay"]
 MOVES = {0: (-1, 0), 1: (1, 0), 2: (0, -1), 3: (0, 1), 4: (0, 0)}  # dcc_core's action order: up down left right stay
-RSS_WARMUP_S = 60.0  # a forked agent touches its copy-on-write pages in its first minute
 
 
 @dataclass
@@ -159,6 +158,27 @@ def mapped_shm(pid: int) -> set[str]:
     return {line.split("/dev/shm/", 1)[1].strip() for line in maps.splitlines() if "/dev/shm/" in line}
 
 
+def resident_mib(pid: int) -> tuple[float, float, float] | None:
+    """(RSS, its anonymous part, its file-backed part) in MiB, from /proc/PID/status.
+
+    The file-backed part is library and mapped-file pages the process has touched, shared with every other agent;
+    a leak grows the anonymous part.
+    """
+    try:
+        fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+        return tuple(int(fields[k].split()[0]) / 1024 for k in ("VmRSS", "RssAnon", "RssFile"))
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def slopes(hours: np.ndarray, mib: np.ndarray) -> tuple[float, float]:
+    """Linear-fit growth in MiB per hour over the whole series and over its second half (a growth that levels
+    off, buffers filling up, shows a smaller late slope)."""
+    whole = float(np.polyfit(hours, mib, 1)[0])
+    half = len(hours) // 2
+    return whole, (float(np.polyfit(hours[half:], mib[half:], 1)[0]) if len(hours) - half >= 3 else whole)
+
+
 def shm_entries() -> dict[str, float]:
     """Fast DDS's shared-memory segments, ports and locks in /dev/shm, with their change times."""
     out = {}
@@ -223,7 +243,7 @@ class Soak:
         self.faults: list[Fault] = []
         self.events: list[dict] = []  # unplanned: a launcher that exited by itself
         self.alive_samples: list[tuple[float, int, int]] = []  # (t, alive agent processes, stopped ones)
-        self.rss: dict[int, list[tuple[float, float]]] = {}  # pid -> [(t, MiB)]
+        self.rss: dict[int, list[tuple[float, float, float, float]]] = {}  # pid -> [(t, RSS, anon, file MiB)]
         self.rss_name: dict[int, str] = {}
         self.ds: list[subprocess.Popen | None] = [None, None]
         self.ds_ports = [free_udp_port(), free_udp_port()]
@@ -359,11 +379,9 @@ class Soak:
             if t - last_rss >= self.args.rss_every:
                 last_rss = t
                 for agent, p in procs.items():
-                    try:
-                        mib = p.memory_info().rss / 2**20
-                    except psutil.Error:
+                    if (mib := resident_mib(p.pid)) is None:
                         continue
-                    self.rss.setdefault(p.pid, []).append((t, mib))
+                    self.rss.setdefault(p.pid, []).append((t, *mib))
                     self.rss_name[p.pid] = f"dcc_agent_{agent}"
                     self.shm_seen |= mapped_shm(p.pid)
             time.sleep(0.2)
@@ -756,20 +774,19 @@ class Soak:
     def rss_growth(self) -> tuple[float, list[dict]]:
         series = []
         for pid, samples in self.rss.items():
-            pts = [(t, m) for t, m in samples if t - samples[0][0] >= RSS_WARMUP_S]
-            if len(pts) < 3 or pts[-1][0] - pts[0][0] < self.args.rss_min_span:
+            pts = np.array([s for s in samples if s[0] - samples[0][0] >= self.args.rss_warmup])
+            if len(pts) < 3 or pts[-1, 0] - pts[0, 0] < self.args.rss_min_span:
                 continue
-            t = np.array([p[0] for p in pts]) / 3600.0
-            m = np.array([p[1] for p in pts])
-            slope = float(np.polyfit(t, m, 1)[0])
-            half = len(t) // 2  # a growth that levels off (buffers filling up) shows a smaller late slope
-            late = float(np.polyfit(t[half:], m[half:], 1)[0]) if len(t) - half >= 3 else slope
+            hours = pts[:, 0] / 3600.0
+            (rss, rss_late), (anon, anon_late), (file, _) = (slopes(hours, pts[:, i]) for i in (1, 2, 3))
             every = max(1, len(pts) // 60)  # the series itself, about 60 points, for a look at its shape
-            series.append({"process": self.rss_name[pid], "pid": pid, "span_s": round(pts[-1][0] - pts[0][0], 1),
-                           "rss_mib_first": round(m[0], 1), "rss_mib_last": round(m[-1], 1),
-                           "growth_mib_per_hour": round(slope, 2),
-                           "growth_second_half_mib_per_hour": round(late, 2),
-                           "samples": [[round(pt[0], 1), round(pt[1], 2)] for pt in pts[::every]]})
+            series.append({"process": self.rss_name[pid], "pid": pid, "span_s": round(pts[-1, 0] - pts[0, 0], 1),
+                           "rss_mib_first": round(pts[0, 1], 1), "rss_mib_last": round(pts[-1, 1], 1),
+                           "growth_mib_per_hour": round(rss, 2), "growth_second_half_mib_per_hour": round(rss_late, 2),
+                           "anon_growth_mib_per_hour": round(anon, 2),
+                           "anon_growth_second_half_mib_per_hour": round(anon_late, 2),
+                           "file_growth_mib_per_hour": round(file, 2),
+                           "samples_t_rss_anon_file": [[round(float(x), 2) for x in row] for row in pts[::every]]})
         series.sort(key=lambda s: -s["growth_mib_per_hour"])
         return (series[0]["growth_mib_per_hour"] if series else 0.0), series
 
@@ -790,6 +807,9 @@ class Soak:
                   + [{"kind": "dev_shm", "name": name} for name in new_shm]
                   + [{"kind": "process_after_launcher_kill", **x} for x in self.leaks_mid_run])
         growth, series = self.rss_growth()
+        with open(self.out / "rss_samples.json", "w") as f:  # every sample, for a closer look than soak.json's
+            json.dump({str(pid): {"process": self.rss_name[pid], "t_rss_anon_file_mib": [
+                [round(x, 2) for x in row] for row in rows]} for pid, rows in self.rss.items()}, f)
         unrecovered = []
         for f in self.faults:
             if f.recovered_s is None or f.recovered_s > f.bound_s:
@@ -832,7 +852,8 @@ class Soak:
             "fault_kinds": {k: sum(f.kind == k for f in self.faults) for k in kinds_run},
             "unrecovered_faults": unrecovered, "events": self.events, "leaked": leaked,
             "rss_growth_mib_per_hour": growth, "rss_evaluated": rss_evaluated,
-            "rss_series_min_span_s": self.args.rss_min_span, "rss_series": series[:10],
+            "rss_warmup_s": self.args.rss_warmup, "rss_series_min_span_s": self.args.rss_min_span,
+            "rss_series": series[:10],
             "bounds_s": {"step_after": STEP_BOUND_S, "agent_back": AGENT_BACK_S, "launcher_gone": LAUNCHER_GONE_S},
         }
 
@@ -917,6 +938,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rss-every", type=float, default=10.0, help="seconds between RSS samples")
     ap.add_argument("--rss-min-span", type=float, default=600.0,
                     help="an agent process's RSS series counts for the growth invariant when it spans this long")
+    ap.add_argument("--rss-warmup", type=float, default=600.0,
+                    help="seconds of an agent process's life before its RSS growth counts: it touches its forked pages "
+                         "in its first minute, and grows while it meets its peers (their discovery data, the pools and "
+                         "writer histories sized by the swarm) up to a bound")
     ap.add_argument("--rss-limit", type=float, default=5.0, help="MiB per hour")
     args = ap.parse_args(argv)
     soak = Soak(args)

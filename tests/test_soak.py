@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import json
+import os
 import subprocess
+import sys
 from pathlib import Path
+from types import ModuleType
 
+import numpy as np
 import pytest
 
 from .conftest import BIN, ROOT
@@ -21,6 +27,34 @@ def run_soak(policy: Path, out: Path, *extra: str, timeout: float) -> tuple[subp
                           capture_output=True, text=True, timeout=timeout)
     report = json.loads((out / "soak.json").read_text()) if (out / "soak.json").exists() else {}
     return done, report
+
+
+@functools.cache
+def load_soak() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("soak", SOAK)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_rss_slopes_tell_a_leak_from_a_level_that_was_reached() -> None:
+    slopes = load_soak().slopes
+    hours = np.linspace(0.0, 1.0, 61)
+    leak_whole, leak_late = slopes(hours, 300.0 + 6.0 * hours)
+    assert leak_whole == pytest.approx(6.0) and leak_late == pytest.approx(6.0)
+    level_whole, level_late = slopes(hours, 300.0 + 30.0 * np.minimum(hours, 0.1))  # 3 MiB in 6 minutes, then flat
+    assert level_whole > 0.5 and level_late == pytest.approx(0.0, abs=1e-9)
+
+
+def test_resident_memory_splits_into_anonymous_and_file_backed_pages() -> None:
+    resident_mib = load_soak().resident_mib
+    rss, anon, file = resident_mib(os.getpid())
+    assert anon > 0 and file > 0 and anon + file <= rss + 1.0  # RSS also counts shared memory pages
+    done = subprocess.Popen(["true"])
+    done.wait()
+    assert resident_mib(done.pid) is None
 
 
 def rejoined_while_server_down(report: dict) -> list[dict]:
