@@ -698,12 +698,30 @@ class Soak:
             out.append((k, trace, ids, steps))
         return out
 
+    def killed_mid_step(self) -> dict[tuple[int, int], set[int]]:
+        """(segment, trace line index) -> the agents SIGKILLed while that step was in progress: the killed process's
+        requests for it went out, and its respawned process decided the step again from a fresh hidden state (other
+        requests). The first two lines after the kill: a line is seen up to one sampling period after it is written."""
+        seen_in: dict[int, int] = {}
+        lines = []
+        for t, seg, _ in self.tail.arrivals:
+            lines.append((t, seg, seen_in.get(seg, 0)))
+            seen_in[seg] = seen_in.get(seg, 0) + 1
+        killed: dict[tuple[int, int], set[int]] = {}
+        for f in self.faults:
+            if f.kind == "agent_kill":
+                for _, seg, i in [x for x in lines if x[0] > f.t][:2]:
+                    killed.setdefault((seg, i), set()).add(int(f.detail["agent"]))
+        return killed
+
     def check_trace(self) -> dict:
         lines = dups = lost = conflicts = audited = executed = 0
-        monitor_steps = monitor_mismatch = monitor_extra = 0
+        monitor_steps = monitor_mismatch = monitor_extra = monitor_redone = 0
         mismatches: list[dict] = []
+        killed = self.killed_mid_step()
         for k, trace, ids, records in self.segments():
             lines += len(trace)
+            line_index = {id(rec): i for i, rec in enumerate(trace)}
             # Split the trace into episodes: steps run 0, 1, 2, ... and start again at 0 with the next episode.
             episodes: list[list[dict]] = []
             for rec in trace:
@@ -755,6 +773,11 @@ class Soak:
                 monitor_steps += 1
                 traced = sorted(tuple(p) for p in line["requests"])
                 seen = sorted(pairs)
+                # A step an agent was killed in: its requests are two processes' (the monitor saw the first's), the
+                # trace's the second's; every other agent's must still match.
+                if (redone := killed.get((k, line_index[id(line)]))) and traced != seen:
+                    monitor_redone += 1
+                    traced, seen = ([p for p in x if p[0] not in redone] for x in (traced, seen))
                 # Every request the trace holds, the monitor counted. It counts more only in an episode where some
                 # action missed its deadline (a stalled, killed or restarting agent's requests went out, its action
                 # was not applied): there the trace's requests must be a subset, elsewhere equal.
@@ -769,7 +792,7 @@ class Soak:
         return {"trace_lines": lines, "steps": executed, "duplicate_trace_lines": dups, "lost_trace_lines": lost,
                 "conflicts": conflicts, "audited_conflicts": audited, "monitor_steps_compared": monitor_steps,
                 "monitor_mismatches": monitor_mismatch, "monitor_mismatch_examples": mismatches,
-                "monitor_extra_requests_steps": monitor_extra}
+                "monitor_extra_requests_steps": monitor_extra, "monitor_steps_redone_by_respawn": monitor_redone}
 
     def rss_growth(self) -> tuple[float, list[dict]]:
         series = []
@@ -871,7 +894,7 @@ class Soak:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
+        fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True)
         arr = self.tail.arrivals
         xs, ys = [], []
         for (t0, s0, _), (t1, s1, _) in zip(arr, arr[1:], strict=False):
@@ -884,10 +907,11 @@ class Soak:
         ax2.step([t / 60 for t, _, _ in self.alive_samples], [n - s for _, n, s in self.alive_samples], where="post",
                  label="agents alive and running")
         ax2.set_ylabel("agents")
-        ax2.set_xlabel("wall time (min)")
+        memory_panel(ax3, self.rss, self.args.rss_warmup)
+        ax3.set_xlabel("wall time (min)")
         colors = dict(zip(KINDS, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
         for f in self.faults:
-            for ax in (ax1, ax2):
+            for ax in (ax1, ax2, ax3):
                 ax.axvline(f.t / 60, color=colors.get(f.kind, "k"), lw=0.6, alpha=0.6)
         handles = [plt.Line2D([], [], color=c, label=k) for k, c in colors.items()]
         ax2.legend(handles=handles, fontsize=7, ncol=4, loc="lower left")
@@ -895,6 +919,25 @@ class Soak:
         fig.tight_layout()
         fig.savefig(self.out / "soak.png", dpi=110)
         plt.close(fig)
+
+
+def memory_panel(ax: object, rss: dict[int, list[tuple[float, ...]]], warmup_s: float) -> None:
+    """Each agent process's anonymous RSS (a running median of 7 samples: the heap trims make a sawtooth), relative to
+    its value when its warm-up ended (grey: the warm-up)."""
+    for rows in rss.values():
+        if len(rows) < 7:
+            continue
+        t = np.array([r[0] for r in rows])
+        anon = np.median(np.lib.stride_tricks.sliding_window_view(np.array([r[2] for r in rows]), 7), axis=1)
+        t = t[3:-3]
+        late = t - rows[0][0] >= warmup_s
+        if not late.any():
+            continue
+        base = anon[late][0]
+        ax.plot(t[~late] / 60, anon[~late] - base, color="0.75", lw=0.6)
+        ax.plot(t[late] / 60, anon[late] - base, lw=0.8)
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_ylabel(f"anonymous RSS (MiB)\nvs. at {warmup_s / 60:.0f} min of life")
 
 
 def moves_conflicts(ep: list[dict]) -> int:
