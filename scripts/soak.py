@@ -27,6 +27,7 @@ Written to OUT: `faults.jsonl` (what, when, which process, as it happens), `soak
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import random
@@ -703,15 +704,17 @@ class Soak:
         requests for it went out, and its respawned process decided the step again from a fresh hidden state (other
         requests). The first two lines after the kill: a line is seen up to one sampling period after it is written."""
         seen_in: dict[int, int] = {}
-        lines = []
-        for t, seg, _ in self.tail.arrivals:
-            lines.append((t, seg, seen_in.get(seg, 0)))
+        lines = []  # (segment, index of the line in its segment), in order of arrival
+        for _, seg, _ in self.tail.arrivals:
+            lines.append((seg, seen_in.get(seg, 0)))
             seen_in[seg] = seen_in.get(seg, 0) + 1
+        times = [t for t, _, _ in self.tail.arrivals]
         killed: dict[tuple[int, int], set[int]] = {}
         for f in self.faults:
             if f.kind == "agent_kill":
-                for _, seg, i in [x for x in lines if x[0] > f.t][:2]:
-                    killed.setdefault((seg, i), set()).add(int(f.detail["agent"]))
+                first = bisect.bisect_right(times, f.t)
+                for line in lines[first:first + 2]:
+                    killed.setdefault(line, set()).add(int(f.detail["agent"]))
         return killed
 
     def check_trace(self) -> dict:
@@ -775,8 +778,9 @@ class Soak:
                 seen = sorted(pairs)
                 # A step an agent was killed in: its requests are two processes' (the monitor saw the first's), the
                 # trace's the second's; every other agent's must still match.
-                if (redone := killed.get((k, line_index[id(line)]))) and traced != seen:
-                    monitor_redone += 1
+                redone = killed.get((k, line_index[id(line)]))
+                differed = traced != seen
+                if redone and differed:
                     traced, seen = ([p for p in x if p[0] not in redone] for x in (traced, seen))
                 # Every request the trace holds, the monitor counted. It counts more only in an episode where some
                 # action missed its deadline (a stalled, killed or restarting agent's requests went out, its action
@@ -789,6 +793,8 @@ class Soak:
                                            "monitor": seen})
                 elif traced != seen:
                     monitor_extra += 1
+                elif differed:  # leaving the killed agents' own requests out reconciled the step
+                    monitor_redone += 1
         return {"trace_lines": lines, "steps": executed, "duplicate_trace_lines": dups, "lost_trace_lines": lost,
                 "conflicts": conflicts, "audited_conflicts": audited, "monitor_steps_compared": monitor_steps,
                 "monitor_mismatches": monitor_mismatch, "monitor_mismatch_examples": mismatches,

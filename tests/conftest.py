@@ -9,12 +9,15 @@ test that fails by timing out cannot slow down or block the tests after it.
 from __future__ import annotations
 
 import ctypes
+import functools
+import importlib.util
 import os
 import random
 import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import psutil
@@ -25,6 +28,17 @@ BIN = ROOT / ".venv" / "bin"
 VENV_PYTHON = BIN / "python"
 MAX_STEPS = 24  # swarm tests compare the first steps; an untrained policy would run all 256
 PR_SET_CHILD_SUBREAPER = 36
+
+
+@functools.cache
+def load_script(name: str) -> ModuleType:
+    """scripts/NAME.py as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up while decorating
+    spec.loader.exec_module(module)
+    return module
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -323,3 +323,20 @@ def test_distributed_shield_under_loss_and_a_sigkill_never_conflicts(lively_poli
     report("distributed shield, 10% loss and a SIGKILL, 16 processes", steps=summary["steps"],
            conflicts=summary["conflicts"], step_ms_median=summary["step_time_ms"]["median"],
            step_ms_p95=summary["step_time_ms"]["p95"])
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_ends_a_node_between_callbacks(signum: int, ros_env: dict[str, str], tmp_path: Path) -> None:
+    """Ctrl-C or SIGTERM while a callback runs: the callback finishes (its publish too), then the node closes. A
+    callback cut off mid-way is a simulator step half applied: its trace line written, its record not."""
+    proc = subprocess.Popen([sys.executable, str(PROCS / "busy_node.py"), str(tmp_path)], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 60
+    while not (tmp_path / "started").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    assert (tmp_path / "started").exists(), proc.communicate(timeout=10)[0]
+    proc.send_signal(signum)
+    output = proc.communicate(timeout=30)[0]
+    assert proc.returncode == 0, output
+    assert (tmp_path / "finished").exists() and (tmp_path / "closed").exists(), output
+    assert "Exception" not in output, output

@@ -18,11 +18,9 @@ The group rule sees it (the count on goal stays at 2 of 3 while agents leave the
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
@@ -31,9 +29,8 @@ from dcc_core.planning.shield import DEFAULT_RESCUE_AFTER, CSPIBTShield, GroupSt
 from dcc_core.world.grid import ACTIONS, NUM_ACTIONS
 from dcc_core.world.mapf import MAPFWorld
 
-from .conftest import VENV_PYTHON
+from .conftest import ROOT, VENV_PYTHON, load_script
 
-ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 256  # the paper's step limit on small maps
 
 ROOM = np.zeros((4, 2), dtype=np.int64)
@@ -108,14 +105,6 @@ def test_group_stall_counts_agents_on_goal_at_the_same_time() -> None:
         left_long_ago.update(np.zeros(3, dtype=bool))
 
 
-def load_guard() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("shield_guard", ROOT / "scripts" / "shield_guard.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def record(test_set: str, successes: list[bool]) -> dict:
     return {"test_set": test_set, "cases": len(successes),
             "per_case": [{"case": i, "success": s, "steps": 10 if s else 256, "requests": 0}
@@ -123,7 +112,7 @@ def record(test_set: str, successes: list[bool]) -> dict:
 
 
 def test_the_guard_lists_cases_the_unshielded_policy_solves_and_the_shield_does_not() -> None:
-    guard = load_guard()
+    guard = load_script("shield_guard")
     plain = [record("s1", [True, True, False]), record("s2", [True])]
     shielded = [record("s1", [True, False, True]), record("s2", [True])]
     sets = guard.compare(plain, shielded)

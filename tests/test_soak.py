@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import functools
-import importlib.util
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
 
-from .conftest import BIN, ROOT
+from .conftest import BIN, ROOT, load_script
 
 pytestmark = pytest.mark.ros
 SOAK = ROOT / "scripts" / "soak.py"
@@ -29,18 +25,8 @@ def run_soak(policy: Path, out: Path, *extra: str, timeout: float) -> tuple[subp
     return done, report
 
 
-@functools.cache
-def load_soak() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("soak", SOAK)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_rss_slopes_tell_a_leak_from_a_level_that_was_reached() -> None:
-    slopes = load_soak().slopes
+    slopes = load_script("soak").slopes
     hours = np.linspace(0.0, 1.0, 61)
     leak_whole, leak_late = slopes(hours, 300.0 + 6.0 * hours)
     assert leak_whole == pytest.approx(6.0) and leak_late == pytest.approx(6.0)
@@ -49,7 +35,7 @@ def test_rss_slopes_tell_a_leak_from_a_level_that_was_reached() -> None:
 
 
 def test_resident_memory_splits_into_anonymous_and_file_backed_pages() -> None:
-    resident_mib = load_soak().resident_mib
+    resident_mib = load_script("soak").resident_mib
     rss, anon, file = resident_mib(os.getpid())
     assert anon > 0 and file > 0 and anon + file <= rss + 1.0  # RSS also counts shared memory pages
     done = subprocess.Popen(["true"])

@@ -3,10 +3,7 @@ loops (scripts/bench_world.py) over random instances, observation layout against
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,16 +14,12 @@ from dcc_core.data.instances import random_instance
 from dcc_core.world.grid import ACTIONS, STAY
 from dcc_core.world.mapf import MAPFWorld, Rewards, fov_neighbours, resolve_moves
 
+from .conftest import load_script
+
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 REWARDS = Rewards()
 
-_spec = importlib.util.spec_from_file_location(
-    "bench_world", Path(__file__).resolve().parents[1] / "scripts" / "bench_world.py"
-)
-bench_world = importlib.util.module_from_spec(_spec)
-sys.modules["bench_world"] = bench_world  # dataclasses look their module up while decorating
-_spec.loader.exec_module(bench_world)
-ReferenceWorld = bench_world.ReferenceWorld
+ReferenceWorld = load_script("bench_world").ReferenceWorld
 
 
 def open_grid(size: int = 6) -> np.ndarray:

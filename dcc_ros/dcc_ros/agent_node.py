@@ -62,7 +62,7 @@ from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
 from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
-from .runtime import make_executor, spin_while
+from .runtime import init_ros, make_executor, spin_while
 from .topics import (
     COMMANDED_TOPIC,
     action_topic,
@@ -780,7 +780,7 @@ def main(argv: list[str] | None = None,
     """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`.
     ``make_policies`` (benchmarks: `dcc_ros.bench.floor`): each agent's policy from the `policy` parameter and the
     ids, instead of the one policy file every agent shares."""
-    rclpy.init(args=argv)
+    init_ros(argv)
     host = rclpy.create_node("dcc_agent_host", start_parameter_services=False, enable_rosout=False)
     # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
     host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import cProfile
 import ctypes
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -12,6 +13,7 @@ from collections.abc import Callable
 import rclpy
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 EXECUTORS = ("events", "single")
 
@@ -51,6 +53,29 @@ def heap_trimmer() -> Callable[[], None]:
     return lambda: trim(0)
 
 
+# Set by SIGINT / SIGTERM: the spin loop ends at its next turn.
+_stop_requested = False
+
+
+def init_ros(argv: list[str] | None) -> None:
+    """`rclpy.init` for a dcc_ros process: Ctrl-C and SIGTERM end the spin between two callbacks, never inside one.
+
+    rclpy's own handlers shut the context down at once (a callback running then fails on its next publish) and call
+    Python's, which raises KeyboardInterrupt at whatever line the callback is on: a simulator step could be half
+    applied, its trace line written and its record not. Here a signal only sets a flag that `spin_while` reads.
+    """
+    global _stop_requested
+    _stop_requested = False
+
+    def request_stop(_signum: int, _frame: object) -> None:
+        global _stop_requested
+        _stop_requested = True
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, request_stop)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+
+
 def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True, period_s: float = 0.1) -> None:
     """Spin until shutdown (Ctrl-C, SIGTERM) or until `keep_going()` is false; trim the heap every TRIM_EVERY_S.
 
@@ -63,7 +88,7 @@ def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True
         profiler.enable()
     trim, next_trim = heap_trimmer(), time.monotonic() + TRIM_EVERY_S
     try:
-        while rclpy.ok() and keep_going():
+        while rclpy.ok() and not _stop_requested and keep_going():
             executor.spin_once(timeout_sec=period_s)
             if time.monotonic() >= next_trim:
                 trim()
@@ -86,7 +111,7 @@ def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = 
     on stderr; Ctrl-C / SIGTERM end the spin; `close` always runs (files flushed, records written).
     Every node takes the `executor` parameter (see `make_executor`); a node's `exit_code` attribute, if it
     has one, is the process's exit status."""
-    rclpy.init(args=argv)
+    init_ros(argv)
     try:
         node = make_node()
         executor = make_executor(str(node.declare_parameter("executor", "events").value))
