@@ -733,14 +733,16 @@ class Soak:
                     episodes.append([rec])
                 else:
                     episodes[-1].append(rec)
-            by_id: dict[int, list[dict]] = {}
+            by_id: dict[int, dict[int, dict]] = {}  # episode -> step -> its (first) trace line
             for i, ep in enumerate(episodes):
                 steps = [r["step"] for r in ep]
                 dups += len(steps) - len(set(steps))
                 lost += (max(steps) + 1) - len(set(steps))  # a gap in the steps: a step without its line
                 ep_id = ids[i] if i < len(ids) else None
                 if ep_id is not None:
-                    by_id[ep_id] = ep
+                    by_step = by_id[ep_id] = {}
+                    for rec in ep:
+                        by_step.setdefault(rec["step"], rec)
                     if ep_id in records:  # an ended episode: its record counts its executed steps
                         executed += records[ep_id][0]
                         audited += records[ep_id][1]
@@ -762,15 +764,15 @@ class Soak:
                         key = (int(c["episode"]), int(c["step"]))
                         counted.setdefault(key, []).extend(tuple(p) for p in c["pairs"])
             for (ep_id, step), pairs in counted.items():
-                ep = by_id.get(ep_id)
-                if ep is None:
+                by_step = by_id.get(ep_id)
+                if by_step is None:
                     continue
-                last = ep[-1]["step"]
+                last = max(by_step)
                 # Steps it saw in full: every step of an episode it closed (drained), else those it flushed as
                 # the episode went on (3 steps behind the status); a monitor killed mid-episode loses the rest.
                 if ep_id not in closed and step > last - 4:
                     continue
-                line = next((r for r in ep if r["step"] == step), None)
+                line = by_step.get(step)
                 if line is None:
                     continue
                 monitor_steps += 1
@@ -946,6 +948,30 @@ def memory_panel(ax: object, rss: dict[int, list[tuple[float, ...]]], warmup_s: 
     ax.set_ylabel(f"anonymous RSS (MiB)\nvs. at {warmup_s / 60:.0f} min of life")
 
 
+def memory_figure(run_dir: Path, warmup_s: float) -> int:
+    """The memory panel of an earlier run on its own: RUN_DIR/soak_memory.png from RUN_DIR/rss_samples.json."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    samples_file = run_dir / "rss_samples.json"
+    try:
+        samples = json.loads(samples_file.read_text())
+        rss = {int(pid): [tuple(row) for row in s["t_rss_anon_file_mib"]] for pid, s in samples.items()}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"soak: cannot read RSS samples from {samples_file}: {e}", file=sys.stderr)
+        return 2
+    fig, ax = plt.subplots(figsize=(11, 4))
+    memory_panel(ax, rss, warmup_s)
+    ax.set_xlabel("wall time (min)")
+    fig.tight_layout()
+    fig.savefig(run_dir / "soak_memory.png", dpi=110)
+    plt.close(fig)
+    print(f"soak: wrote {run_dir / 'soak_memory.png'}")
+    return 0
+
+
 def moves_conflicts(ep: list[dict]) -> int:
     """Vertex and swap conflicts of the executed moves: positions before step t and before step t + 1."""
     count = 0
@@ -965,10 +991,12 @@ def moves_conflicts(ep: list[dict]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--agents", type=int, required=True)
-    ap.add_argument("--minutes", type=float, required=True)
+    ap.add_argument("--agents", type=int)
+    ap.add_argument("--minutes", type=float)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out")
+    ap.add_argument("--memory-figure", metavar="DIR",
+                    help="only draw DIR/soak_memory.png from the DIR/rss_samples.json of an earlier run, and exit")
     ap.add_argument("--shield", choices=["none", "cs-pibt", "distributed"], default="none")
     ap.add_argument("--policy", default=str(ROOT / "models" / "dcc_policy.pt"))
     ap.add_argument("--map-size", type=int, default=0, help="0: about one agent per 10 cells")
@@ -993,6 +1021,11 @@ def main(argv: list[str] | None = None) -> int:
                          "writer histories sized by the swarm) up to a bound")
     ap.add_argument("--rss-limit", type=float, default=5.0, help="MiB per hour")
     args = ap.parse_args(argv)
+    if args.memory_figure:
+        return memory_figure(Path(args.memory_figure), args.rss_warmup)
+    missing = [f"--{name}" for name in ("agents", "minutes", "out") if getattr(args, name) is None]
+    if missing:
+        ap.error(f"the following arguments are required: {', '.join(missing)}")
     soak = Soak(args)
     soak.wall0 = time.time() - soak.now()
 

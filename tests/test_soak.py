@@ -43,6 +43,21 @@ def test_resident_memory_splits_into_anonymous_and_file_backed_pages() -> None:
     assert resident_mib(done.pid) is None
 
 
+def test_the_memory_figure_is_drawn_again_from_a_runs_samples(tmp_path: Path) -> None:
+    rows = [[60.0 * k, 340.0 + 0.1 * k, 280.0 + 0.1 * k, 33.0] for k in range(30)]
+    (tmp_path / "rss_samples.json").write_text(json.dumps({"4242": {"process": "dcc_agent_0",
+                                                                    "t_rss_anon_file_mib": rows}}))
+    drawn = subprocess.run([str(BIN / "python"), str(SOAK), "--memory-figure", str(tmp_path), "--rss-warmup", "300"],
+                           capture_output=True, text=True, timeout=120)
+    assert drawn.returncode == 0, drawn.stderr
+    assert (tmp_path / "soak_memory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (tmp_path / "rss_samples.json").write_text("{not json")
+    broken = subprocess.run([str(BIN / "python"), str(SOAK), "--memory-figure", str(tmp_path)],
+                            capture_output=True, text=True, timeout=120)
+    assert broken.returncode == 2 and len(broken.stderr.strip().splitlines()) == 1
+    assert "rss_samples.json" in broken.stderr
+
+
 def rejoined_while_server_down(report: dict) -> list[dict]:
     return [f for f in report["faults"] if f["kind"] == "agent_kill" and "discovery_server" in f.get("note", "")]
 

@@ -31,7 +31,6 @@ import torch
 from dcc_msgs.msg import Action, Observation, Reply, Request, ShieldMessage
 from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Bool
 from visualization_msgs.msg import Marker, MarkerArray
@@ -62,7 +61,7 @@ from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
 from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
-from .runtime import init_ros, make_executor, spin_while
+from .runtime import checked_executor_kind, run_nodes, spin_while
 from .topics import (
     COMMANDED_TOPIC,
     action_topic,
@@ -780,20 +779,19 @@ def main(argv: list[str] | None = None,
     """Host one or more agents: `dcc_agent --ros-args -p agent_ids:=0,1 -p policy:=models/dcc_policy.pt`.
     ``make_policies`` (benchmarks: `dcc_ros.bench.floor`): each agent's policy from the `policy` parameter and the
     ids, instead of the one policy file every agent shares."""
-    init_ros(argv)
-    host = rclpy.create_node("dcc_agent_host", start_parameter_services=False, enable_rosout=False)
-    # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
-    host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
-    host.declare_parameter("policy", "")
-    host.declare_parameter("precreate_publishers", True)
-    host.declare_parameter("executor", "events")
-    # Agent processes of one machine map one copy of the weights from a file here ("": private copies).
-    host.declare_parameter("shared_weights_dir", "")
-    config = declare_config(host, AgentConfig)
-    g = host.get_parameter
-    nodes: list[AgentNode] = []
-    try:
-        executor = make_executor(str(g("executor").value))
+
+    def make_agents() -> tuple[list[AgentNode], str]:
+        host = rclpy.create_node("dcc_agent_host", start_parameter_services=False, enable_rosout=False)
+        # "3", "0,2,5", "4-7" or an integer array; dynamic typing since `-p agent_ids:=3` arrives as an integer.
+        host.declare_parameter("agent_ids", "0", ParameterDescriptor(dynamic_typing=True))
+        host.declare_parameter("policy", "")
+        host.declare_parameter("precreate_publishers", True)
+        host.declare_parameter("executor", "events")
+        # Agent processes of one machine map one copy of the weights from a file here ("": private copies).
+        host.declare_parameter("shared_weights_dir", "")
+        config = declare_config(host, AgentConfig)
+        g = host.get_parameter
+        executor_kind = checked_executor_kind(str(g("executor").value))  # before the policy loads
         raw_ids = g("agent_ids").value
         ids = parse_agent_ids(",".join(map(str, raw_ids)) if isinstance(raw_ids, list | tuple) else str(raw_ids))
         policy_path = str(g("policy").value)
@@ -804,35 +802,26 @@ def main(argv: list[str] | None = None,
         else:
             policy = load_agent_policy(policy_path, str(g("shared_weights_dir").value), str(g("comm_mode").value))
             policies = dict.fromkeys(ids, policy)
-        for i in ids:
-            node = AgentNode(i, policies[i], config)
-            nodes.append(node)
-            executor.add_node(node)
+        nodes = [AgentNode(i, policies[i], config) for i in ids]
         num_agents = int(g("num_agents").value)
         if bool(g("precreate_publishers").value) and num_agents:
             # Endpoints exist before the first step, so discovery is done when the episode starts.
             for node in nodes:
                 node.ensure_peer_publishers(range(num_agents))
-    except (ValueError, OSError, RuntimeError) as err:
-        print(f"dcc_agent: {err}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    host.get_logger().info(f"agents {ids} ready ({nodes[0].comm_mode}, policy {policy_path}; "
-                           f"{time.process_time():.2f} s of CPU so far)")
-    try:
-        spin_while(executor, period_s=0.5)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
+        host.get_logger().info(f"agents {ids} ready ({nodes[0].comm_mode}, policy {policy_path}; "
+                               f"{time.process_time():.2f} s of CPU so far)")
+        return nodes, executor_kind
+
+    def report(nodes: list[AgentNode]) -> None:
         for node in nodes:
             if node.drops.total():
                 print(f"dcc_agent_{node.agent_id}: dropped {dict(node.drops.counts)}", file=sys.stderr)
             if node.connect_waits:
                 print(f"dcc_agent_{node.agent_id}: {node.connect_waits} waits went on for a neighbour not yet "
                       "connected", file=sys.stderr)
-        executor.shutdown()
-        rclpy.try_shutdown()
-    return 0
+
+    return run_nodes("dcc_agent", make_agents, argv, spin=lambda ex, _nodes: spin_while(ex, period_s=0.5),
+                     close=report)
 
 
 if __name__ == "__main__":

@@ -25,13 +25,17 @@ def make_executor(kind: str) -> Executor:
     to its callback; measured here it costs the agents about 40 % less CPU per step than "single", rclpy's
     SingleThreadedExecutor, which rebuilds its wait set in Python on every wake-up.
     """
-    if kind == "events":
+    if checked_executor_kind(kind) == "events":
         from rclpy.experimental.events_executor import EventsExecutor
 
         return EventsExecutor()
-    if kind == "single":
-        return SingleThreadedExecutor()
-    raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
+    return SingleThreadedExecutor()
+
+
+def checked_executor_kind(kind: str) -> str:
+    if kind not in EXECUTORS:
+        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {kind!r}")
+    return kind
 
 
 # Set to a folder, every dcc_ros process writes a cProfile of its spin there (`python -m pstats FILE`).
@@ -104,30 +108,45 @@ def spin_while(executor: Executor, keep_going: Callable[[], bool] = lambda: True
             profiler.dump_stats(f"{stem}_{part}.prof")
 
 
-def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = None,
-             spin: Callable[[Executor, Node], None] = lambda ex, _node: spin_while(ex),
-             close: Callable[[Node], None] | None = None) -> int:
-    """The shared `main` of the dcc_ros nodes: a node that refuses its parameters exits 2 with one line
-    on stderr; Ctrl-C / SIGTERM end the spin; `close` always runs (files flushed, records written).
-    Every node takes the `executor` parameter (see `make_executor`); a node's `exit_code` attribute, if it
-    has one, is the process's exit status."""
+def run_nodes(prog: str, make_nodes: Callable[[], tuple[list[Node], str]], argv: list[str] | None = None,
+              spin: Callable[[Executor, list[Node]], None] = lambda ex, _nodes: spin_while(ex),
+              close: Callable[[list[Node]], None] | None = None) -> int:
+    """The shared `main` of the dcc_ros processes: `make_nodes` returns the process's nodes and the executor kind
+    (see `make_executor`). Nodes that refuse their parameters exit 2 with one line on stderr; Ctrl-C / SIGTERM end
+    the spin (`init_ros`); `close` always runs (files flushed, records written). The largest `exit_code`
+    attribute of the nodes, if any has one, is the process's exit status."""
     init_ros(argv)
     try:
-        node = make_node()
-        executor = make_executor(str(node.declare_parameter("executor", "events").value))
-    except (ValueError, OSError) as err:
+        nodes, executor_kind = make_nodes()
+        executor = make_executor(executor_kind)
+    except (ValueError, OSError, RuntimeError) as err:
         print(f"{prog}: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    executor.add_node(node)
+    for node in nodes:
+        executor.add_node(node)
     try:
-        spin(executor, node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin(executor, nodes)
+    except ExternalShutdownException:  # a shutdown from elsewhere in the process; signals only stop the loop
         pass
     finally:
         if close is not None:
-            close(node)
+            close(nodes)
         executor.shutdown()
-        node.destroy_node()
+        for node in nodes:
+            node.destroy_node()
         rclpy.try_shutdown()
-    return int(getattr(node, "exit_code", 0))
+    return max(int(getattr(node, "exit_code", 0)) for node in nodes)
+
+
+def run_node(prog: str, make_node: Callable[[], Node], argv: list[str] | None = None,
+             spin: Callable[[Executor, Node], None] = lambda ex, _node: spin_while(ex),
+             close: Callable[[Node], None] | None = None) -> int:
+    """`run_nodes` for a process of one node, which takes the `executor` parameter."""
+
+    def make_nodes() -> tuple[list[Node], str]:
+        node = make_node()
+        return [node], str(node.declare_parameter("executor", "events").value)
+
+    return run_nodes(prog, make_nodes, argv, spin=lambda ex, nodes: spin(ex, nodes[0]),
+                     close=None if close is None else lambda nodes: close(nodes[0]))
