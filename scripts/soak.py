@@ -897,11 +897,7 @@ class Soak:
         return times
 
     def plot(self) -> None:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+        plt = pyplot()
         fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True)
         arr = self.tail.arrivals
         xs, ys = [], []
@@ -929,6 +925,16 @@ class Soak:
         plt.close(fig)
 
 
+def pyplot():  # noqa: ANN201 - matplotlib.pyplot, imported only when a figure is drawn
+    """matplotlib's pyplot on the file-only Agg backend (a soak runs without a display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def memory_panel(ax: object, rss: dict[int, list[tuple[float, ...]]], warmup_s: float) -> None:
     """Each agent process's anonymous RSS (a running median of 7 samples: the heap trims make a sawtooth), relative to
     its value when its warm-up ended (grey: the warm-up)."""
@@ -950,11 +956,7 @@ def memory_panel(ax: object, rss: dict[int, list[tuple[float, ...]]], warmup_s: 
 
 def memory_figure(run_dir: Path, warmup_s: float) -> int:
     """The memory panel of an earlier run on its own: RUN_DIR/soak_memory.png from RUN_DIR/rss_samples.json."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     samples_file = run_dir / "rss_samples.json"
     try:
         samples = json.loads(samples_file.read_text())
