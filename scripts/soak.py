@@ -21,7 +21,9 @@ rounds, but discovery-server and launcher kills `--discovery-kills` / `--launche
   file DCC_FAULT_CONTROL names, which every agent reads again when it changes (`dcc_ros.agent_node`).
 
 Written to OUT: `faults.jsonl` (what, when, which process, as it happens), `soak.json` (figures and invariants),
-`soak.png` (step time and agents alive over wall time). Exit 0 only when every invariant held.
+`soak.png` (step time and agents alive over wall time). Exit 0 only when every invariant held. With
+`--heap-stats`, every process also writes malloc's own figures to OUT/heap_stats (`dcc_ros.heap_stats`), and
+`soak.json` adds each process's growth of live memory, which the heap's swings do not blur as they blur RSS.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 BIN = Path(sys.executable).parent
 
+from dcc_ros.heap_stats import HEAP_STATS_ENV  # noqa: E402
 from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, RANGE_ENV  # noqa: E402
 
 TAG_ENV = "DCC_SOAK_RUN"  # every process of the run inherits it: how leaks are found, whoever their parent
@@ -180,6 +183,32 @@ def slopes(hours: np.ndarray, mib: np.ndarray) -> tuple[float, float]:
     return whole, (float(np.polyfit(hours[half:], mib[half:], 1)[0]) if len(hours) - half >= 3 else whole)
 
 
+def heap_in_use_growth(folder: Path, warmup_s: float, min_span_s: float) -> dict:
+    """Each process's growth of malloc's in-use bytes after `warmup_s` of its life, MiB per hour, from the files
+    `dcc_ros.heap_stats` wrote to `folder` (a line cut short by a SIGKILL is skipped)."""
+    series = []
+    for path in sorted(folder.glob("*.jsonl")):
+        rows = []
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        pts = np.array([(r["t"], r["in_use"] / 2**20, r["py_blocks"]) for r in rows if r["t"] >= warmup_s])
+        if len(pts) < 3 or pts[-1, 0] - pts[0, 0] < min_span_s:
+            continue
+        hours = pts[:, 0] / 3600.0
+        whole, late = slopes(hours, pts[:, 1])
+        series.append({"process": path.stem, "span_s": round(pts[-1, 0] - pts[0, 0], 1),
+                       "in_use_mib_first": round(pts[0, 1], 2), "in_use_mib_last": round(pts[-1, 1], 2),
+                       "growth_mib_per_hour": round(whole, 2), "growth_second_half_mib_per_hour": round(late, 2),
+                       "py_blocks_growth_per_hour": round(slopes(hours, pts[:, 2])[0])})
+    series.sort(key=lambda s: -s["growth_mib_per_hour"])
+    agents = [s["growth_mib_per_hour"] for s in series if s["process"].startswith("dcc_agent")]
+    return {"processes": len(series), "max_mib_per_hour": series[0]["growth_mib_per_hour"] if series else None,
+            "agents_median_mib_per_hour": float(np.median(agents)) if agents else None, "series": series[:10]}
+
+
 def shm_entries() -> dict[str, float]:
     """Fast DDS's shared-memory segments, ports and locks in /dev/shm, with their change times."""
     out = {}
@@ -277,6 +306,8 @@ class Soak:
             "ROS_LOG_DIR": str(self.out / "ros_log"), TAG_ENV: self.tag, FAULT_CONTROL_ENV: str(self.control),
             "DCC_SWARM_KEY": self.key,
         })
+        if self.args.heap_stats:
+            env[HEAP_STATS_ENV] = str(self.out / "heap_stats")
         env.pop("ROS_DISCOVERY_SERVER", None)
         return env
 
@@ -885,6 +916,8 @@ class Soak:
             "rss_growth_mib_per_hour": growth, "rss_evaluated": rss_evaluated,
             "rss_warmup_s": self.args.rss_warmup, "rss_series_min_span_s": self.args.rss_min_span,
             "rss_series": series[:10],
+            **({"heap_in_use_growth": heap_in_use_growth(self.out / "heap_stats", self.args.rss_warmup,
+                                                         self.args.rss_min_span)} if self.args.heap_stats else {}),
             "bounds_s": {"step_after": STEP_BOUND_S, "agent_back": AGENT_BACK_S, "launcher_gone": LAUNCHER_GONE_S},
         }
 
@@ -1022,6 +1055,8 @@ def main(argv: list[str] | None = None) -> int:
                          "in its first minute, and grows while it meets its peers (their discovery data, the pools and "
                          "writer histories sized by the swarm) up to a bound")
     ap.add_argument("--rss-limit", type=float, default=5.0, help="MiB per hour")
+    ap.add_argument("--heap-stats", action="store_true",
+                    help="every process writes malloc's figures to OUT/heap_stats; soak.json adds live-memory growth")
     args = ap.parse_args(argv)
     if args.memory_figure:
         return memory_figure(Path(args.memory_figure), args.rss_warmup)

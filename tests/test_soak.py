@@ -58,6 +58,20 @@ def test_the_memory_figure_is_drawn_again_from_a_runs_samples(tmp_path: Path) ->
     assert "rss_samples.json" in broken.stderr
 
 
+def test_live_memory_growth_is_fitted_after_each_processs_warm_up(tmp_path: Path) -> None:
+    heap_in_use_growth = load_script("soak").heap_in_use_growth
+    mib = 2**20
+    rows = [{"t": 30.0 * k, "in_use": int((150 + (20 if k < 20 else 6 * 30.0 * k / 3600)) * mib), "free": 0,
+             "mmapped": 0, "py_blocks": 1000} for k in range(121)]  # a jump while warming up, then 6 MiB per hour
+    text = "\n".join(json.dumps(r) for r in rows)
+    (tmp_path / "dcc_agent_3_4242.jsonl").write_text(text + '\n{"t": 3630.0, "in_u')  # cut short by a SIGKILL
+    (tmp_path / "dcc_agent_4_4343.jsonl").write_text("\n".join(json.dumps(r) for r in rows[:30]))  # lived 15 min
+    growth = heap_in_use_growth(tmp_path, warmup_s=600.0, min_span_s=600.0)
+    assert growth["processes"] == 1 and growth["series"][0]["process"] == "dcc_agent_3_4242"
+    assert growth["max_mib_per_hour"] == growth["agents_median_mib_per_hour"] == 6.0
+    assert growth["series"][0]["py_blocks_growth_per_hour"] == 0
+
+
 def rejoined_while_server_down(report: dict) -> list[dict]:
     return [f for f in report["faults"] if f["kind"] == "agent_kill" and "discovery_server" in f.get("note", "")]
 
@@ -68,7 +82,8 @@ def test_short_soak_keeps_every_invariant_under_every_kind_of_fault(lively_polic
     # About 3.5 minutes at 8 agent processes, a fault 3-6 s after the last one recovered: each kind at least once.
     # RSS series this short say little about growth per hour: that invariant is left to long soaks (--rss-min-span).
     done, report = run_soak(lively_policy, out, "--agents", "8", "--minutes", "3.5", "--seed", "5", "--fault-every",
-                            "3", "6", "--discovery-kills", "1", "--settle", "20", "--domain", "64", timeout=900)
+                            "3", "6", "--discovery-kills", "1", "--settle", "20", "--domain", "64", "--heap-stats",
+                            timeout=900)
     assert done.returncode == 0, (done.stdout[-3000:], report.get("violations"))
     assert report["ok"] and not report["violations"]
     assert set(report["fault_kinds"]) == KINDS, report["fault_kinds"]
@@ -83,6 +98,8 @@ def test_short_soak_keeps_every_invariant_under_every_kind_of_fault(lively_polic
     assert rejoined_while_server_down(report), "an agent was killed while a discovery server was down"
     assert (out / "faults.jsonl").read_text().count("\n") == len(report["faults"])
     assert (out / "soak.png").stat().st_size > 10_000
+    heap_files = list((out / "heap_stats").glob("dcc_agent_*.jsonl"))
+    assert len(heap_files) >= 8 and all(json.loads(f.read_text().splitlines()[0])["in_use"] > 0 for f in heap_files)
 
 
 def test_an_agent_killed_while_a_discovery_server_is_down_rejoins(lively_policy: Path, tmp_path: Path) -> None:

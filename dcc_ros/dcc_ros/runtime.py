@@ -15,6 +15,8 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from .heap_stats import heap_stats_writer
+
 EXECUTORS = ("events", "single")
 
 
@@ -49,12 +51,21 @@ TRIM_EVERY_S = 30.0
 
 
 def heap_trimmer() -> Callable[[], None]:
+    """malloc_trim(0), followed by a line of malloc statistics when `heap_stats.HEAP_STATS_ENV` is set."""
     try:
         trim = ctypes.CDLL("libc.so.6").malloc_trim
     except (OSError, AttributeError):
         return lambda: None
     trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    return lambda: trim(0)
+    write_stats = heap_stats_writer()
+    if write_stats is None:
+        return lambda: trim(0)
+
+    def trim_and_write() -> None:
+        trim(0)
+        write_stats()
+
+    return trim_and_write
 
 
 # Set by SIGINT / SIGTERM: the spin loop ends at its next turn.

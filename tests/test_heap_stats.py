@@ -1,0 +1,41 @@
+"""malloc's own figures per process (dcc_ros.heap_stats): live native memory is seen, freed memory is not."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+from .conftest import BIN
+
+PROGRAM = """
+import gc
+from dcc_ros.heap_stats import heap_stats_writer
+write = heap_stats_writer()
+write()
+kept = [bytearray(2048) for _ in range(10_000)]  # 20 MiB in blocks malloc serves from its heap
+write()
+del kept
+gc.collect()
+write()
+"""
+
+
+def test_heap_stats_follow_live_memory_and_name_the_process(tmp_path: Path) -> None:
+    folder = tmp_path / "heap"
+    done = subprocess.run([str(BIN / "python"), "-c", PROGRAM], env={"DCC_HEAP_STATS_DIR": str(folder)},
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    (path,) = folder.glob("*.jsonl")
+    assert path.stem.rsplit("_", 1)[1].isdigit()  # <process name>_<pid>
+    before, during, after = (json.loads(line) for line in path.read_text().splitlines())
+    mib = 2**20
+    assert during["in_use"] - before["in_use"] > 19 * mib
+    assert after["in_use"] - before["in_use"] < 2 * mib
+    assert during["t"] >= before["t"] and isinstance(during["py_blocks"], int)
+
+
+def test_no_folder_no_writer() -> None:
+    done = subprocess.run([str(BIN / "python"), "-c", "from dcc_ros.heap_stats import heap_stats_writer as w; "
+                           "assert w() is None"], env={}, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
