@@ -6,7 +6,9 @@ import json
 import subprocess
 from pathlib import Path
 
-from .conftest import BIN
+import pytest
+
+from .conftest import BIN, ROOT
 
 PROGRAM = """
 import gc
@@ -39,3 +41,17 @@ def test_no_folder_no_writer() -> None:
     done = subprocess.run([str(BIN / "python"), "-c", "from dcc_ros.heap_stats import heap_stats_writer as w; "
                            "assert w() is None"], env={}, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
+
+
+@pytest.mark.ros
+def test_a_deeper_writer_history_costs_more_per_channel(ros_env: dict[str, str]) -> None:
+    """scripts/channel_memory.py over real DDS: a history of 16 samples fills with more than one of 2."""
+    done = subprocess.run([str(BIN / "python"), str(ROOT / "scripts" / "channel_memory.py"), "--writers", "20",
+                           "--messages", "20", "--depths", "16", "2", "--runs", "1", "--domain",
+                           ros_env["ROS_DOMAIN_ID"]], env=ros_env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = {int(line.split()[0]): [float(x) for x in line.split()[1:]] for line in done.stdout.splitlines()[1:]}
+    assert set(rows) == {16, 2}
+    fill_16, fill_2 = rows[16][1], rows[2][1]
+    assert fill_16 > 3 * fill_2 and fill_16 > 10.0, rows  # about 16 and 2 samples of 1.1 KB
+    assert all(r[0] > 10.0 and r[3] > 1.0 for r in rows.values()), rows  # creating and matching cost something

@@ -23,6 +23,16 @@ class _MallInfo2(ctypes.Structure):
                                                      "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
+def malloc_info() -> Callable[[], _MallInfo2] | None:
+    """glibc's `mallinfo2` (None where malloc is not glibc's): `uordblks` in use, `fordblks` free, `hblkhd` mmapped."""
+    try:
+        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+    mallinfo2.restype = _MallInfo2
+    return mallinfo2
+
+
 def heap_stats_writer() -> Callable[[], None] | None:
     """A function that appends one JSON line to DIR/<process name>_<pid>.jsonl; None when HEAP_STATS_ENV is unset
     or malloc is not glibc's. Each line: `t` (s since this call), `in_use` and `free` (malloc, bytes), `mmapped`
@@ -30,11 +40,9 @@ def heap_stats_writer() -> Callable[[], None] | None:
     folder = os.environ.get(HEAP_STATS_ENV, "")
     if not folder:
         return None
-    try:
-        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
-    except (OSError, AttributeError):
+    mallinfo2 = malloc_info()
+    if mallinfo2 is None:
         return None
-    mallinfo2.restype = _MallInfo2
     with open("/proc/self/comm") as fh:  # agents forked from the zygote are named after their agent
         name = fh.read().strip()
     os.makedirs(folder, exist_ok=True)
