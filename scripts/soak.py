@@ -183,6 +183,15 @@ def slopes(hours: np.ndarray, mib: np.ndarray) -> tuple[float, float]:
     return whole, (float(np.polyfit(hours[half:], mib[half:], 1)[0]) if len(hours) - half >= 3 else whole)
 
 
+def after_warmup(points: list, warmup_s: float, min_span_s: float) -> np.ndarray | None:
+    """The rows (time first) from `warmup_s` after a series' first one on, or None when fewer than 3 or spanning less
+    than `min_span_s`: what both growth fits (RSS from /proc, malloc's in-use bytes) are read from."""
+    if not points:
+        return None
+    pts = np.array([p for p in points if p[0] - points[0][0] >= warmup_s])
+    return None if len(pts) < 3 or pts[-1, 0] - pts[0, 0] < min_span_s else pts
+
+
 def heap_in_use_growth(folder: Path, warmup_s: float, min_span_s: float) -> dict:
     """Each process's growth of malloc's in-use bytes after `warmup_s` of its life, MiB per hour, from the files
     `dcc_ros.heap_stats` wrote to `folder` (a line cut short by a SIGKILL is skipped)."""
@@ -194,13 +203,13 @@ def heap_in_use_growth(folder: Path, warmup_s: float, min_span_s: float) -> dict
                 rows.append(json.loads(line))
             except json.JSONDecodeError:
                 continue
-        pts = np.array([(r["t"], r["in_use"] / 2**20, r["py_blocks"]) for r in rows if r["t"] >= warmup_s])
-        if len(pts) < 3 or pts[-1, 0] - pts[0, 0] < min_span_s:
+        pts = after_warmup([(r["t"], r["in_use"] / 2**20, r["py_blocks"]) for r in rows], warmup_s, min_span_s)
+        if pts is None:
             continue
         hours = pts[:, 0] / 3600.0
         whole, late = slopes(hours, pts[:, 1])
-        series.append({"process": path.stem, "span_s": round(pts[-1, 0] - pts[0, 0], 1),
-                       "in_use_mib_first": round(pts[0, 1], 2), "in_use_mib_last": round(pts[-1, 1], 2),
+        series.append({"process": path.stem, "span_s": round(float(pts[-1, 0] - pts[0, 0]), 1),
+                       "in_use_mib_first": round(float(pts[0, 1]), 2), "in_use_mib_last": round(float(pts[-1, 1]), 2),
                        "growth_mib_per_hour": round(whole, 2), "growth_second_half_mib_per_hour": round(late, 2),
                        "py_blocks_growth_per_hour": round(slopes(hours, pts[:, 2])[0])})
     series.sort(key=lambda s: -s["growth_mib_per_hour"])
@@ -836,8 +845,8 @@ class Soak:
     def rss_growth(self) -> tuple[float, list[dict]]:
         series = []
         for pid, samples in self.rss.items():
-            pts = np.array([s for s in samples if s[0] - samples[0][0] >= self.args.rss_warmup])
-            if len(pts) < 3 or pts[-1, 0] - pts[0, 0] < self.args.rss_min_span:
+            pts = after_warmup(samples, self.args.rss_warmup, self.args.rss_min_span)
+            if pts is None:
                 continue
             hours = pts[:, 0] / 3600.0
             (rss, rss_late), (anon, anon_late), (file, _) = (slopes(hours, pts[:, i]) for i in (1, 2, 3))

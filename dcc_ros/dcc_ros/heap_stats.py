@@ -9,6 +9,7 @@ Python's own allocator has out) says whether live growth is Python objects or na
 from __future__ import annotations
 
 import ctypes
+import functools
 import json
 import os
 import sys
@@ -23,11 +24,19 @@ class _MallInfo2(ctypes.Structure):
                                                      "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
+@functools.cache
+def glibc() -> ctypes.CDLL | None:
+    """The process's glibc, loaded once (None where the C library is another)."""
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
 def malloc_info() -> Callable[[], _MallInfo2] | None:
     """glibc's `mallinfo2` (None where malloc is not glibc's): `uordblks` in use, `fordblks` free, `hblkhd` mmapped."""
-    try:
-        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
-    except (OSError, AttributeError):
+    mallinfo2 = getattr(glibc(), "mallinfo2", None)
+    if mallinfo2 is None:
         return None
     mallinfo2.restype = _MallInfo2
     return mallinfo2

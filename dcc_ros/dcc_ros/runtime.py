@@ -15,7 +15,7 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from .heap_stats import heap_stats_writer
+from .heap_stats import glibc, heap_stats_writer
 
 EXECUTORS = ("events", "single")
 
@@ -52,9 +52,8 @@ TRIM_EVERY_S = 30.0
 
 def heap_trimmer() -> Callable[[], None]:
     """malloc_trim(0), followed by a line of malloc statistics when `heap_stats.HEAP_STATS_ENV` is set."""
-    try:
-        trim = ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):
+    trim = getattr(glibc(), "malloc_trim", None)
+    if trim is None:
         return lambda: None
     trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
     write_stats = heap_stats_writer()
