@@ -60,7 +60,7 @@ from .auth import bad_mac_kind, swarm_key
 from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
-from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
+from .qos import LATCHED_QOS, LATCHED_READER_QOS, PEER_WRITER_DEPTH, WRITER_DEPTH, WRITER_QOS, inbox_qos, writer_qos
 from .runtime import checked_executor_kind, run_nodes, spin_while
 from .topics import (
     COMMANDED_TOPIC,
@@ -253,11 +253,13 @@ class AgentNode(Node):
         self.one_hot = [torch.zeros(NUM_ACTIONS)] + [torch.eye(NUM_ACTIONS)[a].clone() for a in range(NUM_ACTIONS)]
 
     # --- publishers to neighbours, created when first needed ---------------------------------------
-    def _outbox(self, table: dict[int, Outbox], msg_type: type[Request] | type[Reply], topic_of,  # noqa: ANN001
-                peer: int) -> Outbox:
+    def _outbox(self, table: dict[int, Outbox], msg_type: type[Request] | type[Reply] | type[ShieldMessage],
+                topic_of, peer: int) -> Outbox:  # noqa: ANN001
         box = table.get(peer)
         if box is None:
-            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort)))
+            depth = WRITER_DEPTH if msg_type is ShieldMessage else PEER_WRITER_DEPTH
+            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer),
+                                                             writer_qos(self.best_effort, depth)))
         return box
 
     def ensure_peer_publishers(self, peers: range | list[int]) -> None:

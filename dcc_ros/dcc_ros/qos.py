@@ -16,14 +16,26 @@ INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH, reli
 # Readers of latched topics (observations): late joiners still get the latest, floods do not displace it.
 LATCHED_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# Protocol writers keep 32 samples (32 steps of requests or replies to one peer): enough for a reader matched a
-# few steps late (a 64-agent swarm creates its publishers to new neighbours mid-episode; discovery takes a few
-# steps) to still receive every message. Not more: the history is allocated as it fills and kept, 3 writers per
-# peer x depth x ~1.1 KB per agent process (256 samples made an agent grow ~30 MiB over its first hours), and a
-# restarted monitor is sent every writer's history again before it can count.
+# Writers keep a short history, transient local: a reader matched late (a 64-agent swarm creates its publishers to
+# new neighbours mid-episode; discovery takes a few steps) still receives what was sent before the match. The
+# history is allocated as it fills and kept, per writer, and an agent has up to 3 writers per peer, so it is kept
+# short: a request or reply writer sends at most one message per step to its peer, so 8 samples cover its last 8
+# steps, and a late reader matches within a step or two (the first step waits up to `connect_timeout_s` for an
+# unproven neighbour). At depth 32 each writer an agent first used cost it ~55 KiB,
+# a third of it the history (`scripts/channel_memory.py`), and a restarted monitor is sent every writer's history
+# again before it can count. The action writer and the distributed shield's writers (several messages per step to
+# one peer) keep 32.
+PEER_WRITER_DEPTH = 8
 WRITER_DEPTH = 32
-WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=WRITER_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def reliable_writer_qos(depth: int) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+WRITER_QOS = reliable_writer_qos(WRITER_DEPTH)
+PEER_WRITER_QOS = reliable_writer_qos(PEER_WRITER_DEPTH)
 BEST_EFFORT_INBOX_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=READER_DEPTH,
                                    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 BEST_EFFORT_WRITER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
@@ -36,5 +48,8 @@ def inbox_qos(best_effort: bool) -> QoSProfile:
     return BEST_EFFORT_INBOX_QOS if best_effort else INBOX_QOS
 
 
-def writer_qos(best_effort: bool) -> QoSProfile:
-    return BEST_EFFORT_WRITER_QOS if best_effort else WRITER_QOS
+def writer_qos(best_effort: bool, depth: int = PEER_WRITER_DEPTH) -> QoSProfile:
+    """A protocol writer's QoS: `depth` samples of history when reliable."""
+    if best_effort:
+        return BEST_EFFORT_WRITER_QOS
+    return PEER_WRITER_QOS if depth == PEER_WRITER_DEPTH else reliable_writer_qos(depth)
