@@ -48,8 +48,6 @@ def inbox_qos(best_effort: bool) -> QoSProfile:
     return BEST_EFFORT_INBOX_QOS if best_effort else INBOX_QOS
 
 
-def writer_qos(best_effort: bool, depth: int = PEER_WRITER_DEPTH) -> QoSProfile:
-    """A protocol writer's QoS: `depth` samples of history when reliable."""
-    if best_effort:
-        return BEST_EFFORT_WRITER_QOS
-    return PEER_WRITER_QOS if depth == PEER_WRITER_DEPTH else reliable_writer_qos(depth)
+def writer_qos(best_effort: bool, reliable: QoSProfile = PEER_WRITER_QOS) -> QoSProfile:
+    """A protocol writer's QoS: the reliable profile given, or the best-effort one."""
+    return BEST_EFFORT_WRITER_QOS if best_effort else reliable
