@@ -38,10 +38,10 @@ def measure(role: str, writers: int, depth: int, messages: int) -> dict:
 
     mallinfo = malloc_info()
     if mallinfo is None:
-        raise SystemExit("channel_memory: needs glibc's malloc (mallinfo2)")
+        raise SystemExit("channel_memory: needs glibc's malloc or jemalloc")
 
     def kib() -> float:
-        return mallinfo().uordblks / 1024
+        return mallinfo().in_use / 1024
 
     rclpy.init()
     node = rclpy.create_node(f"channel_memory_{role}")

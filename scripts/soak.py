@@ -51,7 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 BIN = Path(sys.executable).parent
 
-from dcc_ros.heap_stats import HEAP_STATS_ENV  # noqa: E402
+from dcc_ros.heap_stats import HEAP_STATS_ENV, MALLOCS, malloc_env  # noqa: E402
 from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, RANGE_ENV  # noqa: E402
 
 TAG_ENV = "DCC_SOAK_RUN"  # every process of the run inherits it: how leaks are found, whoever their parent
@@ -318,7 +318,7 @@ class Soak:
         if self.args.heap_stats:
             env[HEAP_STATS_ENV] = str(self.out / "heap_stats")
         env.pop("ROS_DISCOVERY_SERVER", None)
-        return env
+        return malloc_env(env, self.args.malloc)  # the discovery servers too, as dcc-swarm's own
 
     def start_ds(self, k: int) -> None:
         binary = str(BIN / "fast-discovery-server")
@@ -339,7 +339,7 @@ class Soak:
                 "--episodes", "1000000", "--max-steps", str(a.max_steps), "--step-deadline", str(a.step_deadline),
                 "--wait-timeout", str(a.wait_timeout), "--lost-after", str(a.lost_after),
                 "--discovery-server", self.servers(), "--quiet", "--out", str(out),
-                "--agents-per-process", "1"]
+                "--agents-per-process", "1", "--malloc", a.malloc]
         if a.shield != "none":
             argv += ["--shield", a.shield]
         return argv
@@ -911,7 +911,7 @@ class Soak:
         return {
             "ok": not violations, "violations": violations,
             "agents": self.args.agents, "minutes": self.args.minutes, "seed": self.args.seed,
-            "shield": self.args.shield, "wall_s": round(self.now(), 1), **trace,
+            "shield": self.args.shield, "malloc": self.args.malloc, "wall_s": round(self.now(), 1), **trace,
             "step_time_s": {"median": float(np.median(steps_wall)) if steps_wall else None,
                             "p95": float(np.percentile(steps_wall, 95)) if steps_wall else None,
                             "max": float(max(steps_wall)) if steps_wall else None},
@@ -1042,6 +1042,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--memory-figure", metavar="DIR",
                     help="only draw DIR/soak_memory.png from the DIR/rss_samples.json of an earlier run, and exit")
     ap.add_argument("--shield", choices=["none", "cs-pibt", "distributed"], default="none")
+    ap.add_argument("--malloc", choices=MALLOCS, default="jemalloc", help="every process's allocator (dcc-swarm's)")
     ap.add_argument("--policy", default=str(ROOT / "models" / "dcc_policy.pt"))
     ap.add_argument("--map-size", type=int, default=0, help="0: about one agent per 10 cells")
     ap.add_argument("--max-steps", type=int, default=64, help="steps per episode (episodes run back to back)")
@@ -1072,6 +1073,10 @@ def main(argv: list[str] | None = None) -> int:
     missing = [f"--{name}" for name in ("agents", "minutes", "out") if getattr(args, name) is None]
     if missing:
         ap.error(f"the following arguments are required: {', '.join(missing)}")
+    try:
+        malloc_env({}, args.malloc)
+    except ValueError as err:
+        ap.error(str(err))
     soak = Soak(args)
     soak.wall0 = time.time() - soak.now()
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import cProfile
-import ctypes
 import os
 import signal
 import sys
@@ -15,7 +14,7 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from .heap_stats import glibc, heap_stats_writer
+from .heap_stats import heap_stats_writer, heap_trim
 
 EXECUTORS = ("events", "single")
 
@@ -46,22 +45,22 @@ PROFILE_ENV = "DCC_PROFILE_DIR"
 
 # glibc keeps the pages a process freed between live blocks of its heap resident: a node that runs for hours
 # (messages of every size allocated and freed from several threads) grows by that fragmentation, though its
-# live memory does not. Every TRIM_EVERY_S the spin loop gives those pages back (malloc_trim; not glibc: no-op).
+# live memory does not. Every TRIM_EVERY_S the spin loop gives those pages back (`heap_stats.heap_trim`: glibc's
+# malloc_trim, or a purge of jemalloc's arenas; another allocator: no-op).
 TRIM_EVERY_S = 30.0
 
 
 def heap_trimmer() -> Callable[[], None]:
     """malloc_trim(0), followed by a line of malloc statistics when `heap_stats.HEAP_STATS_ENV` is set."""
-    trim = getattr(glibc(), "malloc_trim", None)
+    trim = heap_trim()
     if trim is None:
         return lambda: None
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
     write_stats = heap_stats_writer()
     if write_stats is None:
-        return lambda: trim(0)
+        return trim
 
     def trim_and_write() -> None:
-        trim(0)
+        trim()
         write_stats()
 
     return trim_and_write

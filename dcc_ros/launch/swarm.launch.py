@@ -7,7 +7,8 @@ Both start from the defaults file, config/swarm.yaml; the launch arguments (`dcc
 override it. Like `dcc-swarm`, it runs every node on UDP over loopback without shared memory
 (`dcc_ros.transport`) unless FASTRTPS_DEFAULT_PROFILES_FILE is set, and signs every protocol message
 (`dcc_ros.keys.launch_key_env`): with DCC_SWARM_KEY's key, the key file `swarm_key_file:=PATH` (mode 0600, or
-DCC_SWARM_KEY_FILE) names, or a fresh key; `no_auth:=true` is the only way to run unsigned.
+DCC_SWARM_KEY_FILE) names, or a fresh key; `no_auth:=true` is the only way to run unsigned. Every node allocates
+through Ray's jemalloc, preloaded (`dcc_ros.heap_stats.malloc_env`), unless `malloc:=glibc`.
 """
 
 import os
@@ -18,6 +19,7 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironment
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from dcc_ros.heap_stats import MALLOCS, PRELOAD_ENV, malloc_env
 from dcc_ros.keys import launch_key_env
 from dcc_ros.params import AGENTS, LAUNCH_ARGUMENTS, MONITOR, SIM, launch_parameters, load_defaults
 from dcc_ros.transport import profile_env
@@ -41,7 +43,9 @@ def _nodes(context):  # noqa: ANN001, ANN202
     # Before the nodes: each takes the launch's environment as it stands when it starts.
     keys = [UnsetEnvironmentVariable(name) if value is None else SetEnvironmentVariable(name, value)
             for name, value in key_env.items()]
-    return [*keys, monitor, *agents, sim]
+    preload = malloc_env(dict(os.environ), LaunchConfiguration("malloc").perform(context)).get(PRELOAD_ENV)
+    allocator = [SetEnvironmentVariable(PRELOAD_ENV, preload)] if preload else []
+    return [*keys, *allocator, monitor, *agents, sim]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -49,7 +53,9 @@ def generate_launch_description() -> LaunchDescription:
             for name, sections in LAUNCH_ARGUMENTS.items()]
     args += [DeclareLaunchArgument("no_auth", default_value="false", description="run unsigned (no swarm key)"),
              DeclareLaunchArgument("swarm_key_file", default_value="",
-                                   description="the swarm key from this file (hex, mode 0600) instead of a fresh one")]
+                                   description="the swarm key from this file (hex, mode 0600) instead of a fresh one"),
+             DeclareLaunchArgument("malloc", default_value="jemalloc", choices=list(MALLOCS),
+                                   description="every node's allocator (jemalloc: Ray's, preloaded)")]
     transport = [SetEnvironmentVariable(name, value)
                  for name, value in profile_env(LOOPBACK_PROFILE, os.environ).items()]
     return LaunchDescription([*args, *transport, OpaqueFunction(function=_nodes)])

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from dcc_core.planning.shield import add_shield_arguments, shield_config
 from dcc_core.policy.protocol import COMM_MODES
+from dcc_ros.heap_stats import MALLOCS, malloc_env
 from dcc_ros.keys import launch_key_env
 from dcc_ros.params import AGENTS, MONITOR, SIM, load_defaults
 from dcc_ros.progress import PROGRESS_MODES
@@ -102,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--swarm-key-file", default="", metavar="PATH",
                     help="sign with the key in this file (hex, mode 0600; the nodes read it, it stays out of their "
                          "environment): one key for several hosts")
+    ap.add_argument("--malloc", choices=MALLOCS, default="jemalloc",
+                    help="the allocator of every process started (jemalloc: Ray's, preloaded; it keeps the heap of a "
+                         "node that runs for hours from fragmenting, docs/benchmarks.md#soak)")
     ap.add_argument("--executor", choices=list(EXECUTORS), default=sim["executor"],
                     help="rclpy executor of every node (events: the C++ EventsExecutor, cheaper per callback)")
     ap.add_argument("--shared-weights", action=argparse.BooleanOptionalAction, default=True,
@@ -213,7 +217,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"dcc-swarm: {err}", file=sys.stderr)
         return 2
     files = write_params(out, args, n)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    try:
+        env = malloc_env(dict(os.environ, PYTHONUNBUFFERED="1"), args.malloc)
+    except ValueError as err:
+        print(f"dcc-swarm: {err}", file=sys.stderr)
+        return 2
     processes = -(-n // args.agents_per_process)
     try:
         discovery, server_address, server_argvs = discovery_plan(args, processes)

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dcc_ros.heap_stats import PRELOAD_ENV
 from dcc_ros.lifetime import die_with_parent
 from dcc_ros.progress import EpisodeProgress
 from dcc_ros.swarm.plan import DISCOVERY_ENV, SUPER_CLIENT_ENV, agents_here
@@ -182,7 +183,7 @@ class Launcher:
                 "shared_weights_dir": str(self.out / "weights") if self.args.shared_weights else ""}
         # The forkserver starts with this process's environment: what it needs from the swarm's goes there.
         os.environ[ZYGOTE_ENV] = json.dumps(spec)
-        for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MALLOC_ARENA_MAX"):
+        for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", PRELOAD_ENV):
             if name in env:
                 os.environ[name] = env[name]
         multiprocessing.forkserver.ensure_running()  # it loads the policy while the other children start
