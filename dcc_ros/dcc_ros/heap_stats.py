@@ -8,8 +8,8 @@ jemalloc's `stats.*`): `in_use` (bytes handed out and not freed, every arena) gr
 Python objects or native code (DDS, torch).
 
 glibc keeps freed chunks between live ones, and a node that creates DDS endpoints for hours fragments its heap;
-jemalloc's size-class slabs do not (docs/benchmarks.md#soak), so `dcc-swarm` preloads the jemalloc that Ray's wheel
-ships (`malloc_env`) unless told `--malloc glibc`.
+jemalloc's size-class slabs do not (docs/benchmarks.md#soak). `dcc-swarm --malloc jemalloc` preloads the jemalloc
+that Ray's wheel ships into every process it starts (`malloc_env`).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def jemalloc_library() -> Path | None:
 
 
 PRELOAD_ENV = "LD_PRELOAD"
-MALLOCS = ("jemalloc", "glibc")
+MALLOCS = ("glibc", "jemalloc")
 
 
 def malloc_env(env: dict[str, str], malloc: str) -> dict[str, str]:
@@ -80,7 +80,7 @@ def malloc_env(env: dict[str, str], malloc: str) -> dict[str, str]:
 
 @functools.cache
 def jemalloc_ctl() -> Callable | None:
-    """jemalloc's `mallctl` when jemalloc is this process's malloc (preloaded: `JEMALLOC_ENV`), else None."""
+    """jemalloc's `mallctl` when jemalloc is this process's malloc (preloaded: `malloc_env`), else None."""
     mallctl = getattr(ctypes.CDLL(None), "mallctl", None)
     if mallctl is not None:
         mallctl.argtypes = [ctypes.c_char_p, ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t), ctypes.c_void_p,

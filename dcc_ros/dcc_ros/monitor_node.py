@@ -36,10 +36,6 @@ DRAIN_SETTLE_S = 0.5  # an ended episode closes when its requests are all counte
 DRAIN_QUIET_S = 2.0  # or after this long without one of its messages,
 DRAIN_MAX_S = 60.0  # or, at the latest, this long after the episode ended
 READY_QUIET_S = 1.0  # ready: every inbox writer matched and their history taken (this long without a message),
-# and the graph's list of writers unchanged this long: at 64 busy agent processes, discovery brings a restarted
-# monitor the endpoints in batches with pauses of over a second, and writers it matched after that replayed less
-# than their history had lost (request and reply writers keep 8 samples).
-READY_GRAPH_STILL_S = 3.0
 READY_MAX_S = 60.0  # or, at the latest, this long after start-up (with a warning naming what is unmatched)
 
 
@@ -189,7 +185,7 @@ class MonitorNode(Node):
         if listed != self.listed_writers:  # discovery still brings in endpoints
             self.listed_writers, self.graph_changed = listed, now
         settled = (self.joined_running or now - self.last_arrival >= READY_QUIET_S) and (
-            now - self.graph_changed >= READY_GRAPH_STILL_S)
+            now - self.graph_changed >= READY_QUIET_S)
         if (missing or not settled) and now - self.started < READY_MAX_S:
             return
         if missing:

@@ -7,8 +7,8 @@ Both start from the defaults file, config/swarm.yaml; the launch arguments (`dcc
 override it. Like `dcc-swarm`, it runs every node on UDP over loopback without shared memory
 (`dcc_ros.transport`) unless FASTRTPS_DEFAULT_PROFILES_FILE is set, and signs every protocol message
 (`dcc_ros.keys.launch_key_env`): with DCC_SWARM_KEY's key, the key file `swarm_key_file:=PATH` (mode 0600, or
-DCC_SWARM_KEY_FILE) names, or a fresh key; `no_auth:=true` is the only way to run unsigned. Every node allocates
-through Ray's jemalloc, preloaded (`dcc_ros.heap_stats.malloc_env`), unless `malloc:=glibc`.
+DCC_SWARM_KEY_FILE) names, or a fresh key; `no_auth:=true` is the only way to run unsigned. `malloc:=jemalloc`
+makes every node allocate through Ray's jemalloc, preloaded (`dcc_ros.heap_stats.malloc_env`).
 """
 
 import os
@@ -54,7 +54,7 @@ def generate_launch_description() -> LaunchDescription:
     args += [DeclareLaunchArgument("no_auth", default_value="false", description="run unsigned (no swarm key)"),
              DeclareLaunchArgument("swarm_key_file", default_value="",
                                    description="the swarm key from this file (hex, mode 0600) instead of a fresh one"),
-             DeclareLaunchArgument("malloc", default_value="jemalloc", choices=list(MALLOCS),
+             DeclareLaunchArgument("malloc", default_value="glibc", choices=list(MALLOCS),
                                    description="every node's allocator (jemalloc: Ray's, preloaded)")]
     transport = [SetEnvironmentVariable(name, value)
                  for name, value in profile_env(LOOPBACK_PROFILE, os.environ).items()]
