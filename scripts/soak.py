@@ -1042,7 +1042,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--memory-figure", metavar="DIR",
                     help="only draw DIR/soak_memory.png from the DIR/rss_samples.json of an earlier run, and exit")
     ap.add_argument("--shield", choices=["none", "cs-pibt", "distributed"], default="none")
-    ap.add_argument("--malloc", choices=MALLOCS, default="glibc", help="every process's allocator (dcc-swarm's)")
+    ap.add_argument("--malloc", choices=MALLOCS, default="jemalloc", help="every process's allocator (dcc-swarm's)")
     ap.add_argument("--policy", default=str(ROOT / "models" / "dcc_policy.pt"))
     ap.add_argument("--map-size", type=int, default=0, help="0: about one agent per 10 cells")
     ap.add_argument("--max-steps", type=int, default=64, help="steps per episode (episodes run back to back)")

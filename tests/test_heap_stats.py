@@ -73,7 +73,7 @@ def test_malloc_env_preloads_jemalloc_once_and_keeps_other_preloads() -> None:
 
 
 def test_dcc_swarm_refuses_jemalloc_without_the_library(tmp_path: Path) -> None:
-    """Without Ray's jemalloc, --malloc jemalloc stops with one line naming the flag."""
+    """Without Ray's jemalloc, --malloc jemalloc (the default) stops with one line naming the flag."""
     program = ("import sys, dcc_ros.heap_stats as h; h.jemalloc_library = lambda: None; "
                "from dcc_ros.swarm.cli import main; sys.exit(main(sys.argv[1:]))")
     done = subprocess.run([str(BIN / "python"), "-c", program, "--policy", str(ROOT / "models" / "dcc_policy.pt"),

@@ -101,8 +101,8 @@ def test_short_soak_keeps_every_invariant_under_every_kind_of_fault(lively_polic
     heap_files = list((out / "heap_stats").glob("dcc_agent_*.jsonl"))
     first_lines = [json.loads(f.read_text().splitlines()[0]) for f in heap_files]
     assert len(heap_files) >= 8 and all(line["in_use"] > 0 for line in first_lines)
-    assert report["malloc"] == "glibc" and all(line["malloc"] == "glibc" for line in first_lines), \
-        "every agent allocates through glibc's malloc by default"
+    assert report["malloc"] == "jemalloc" and all(line["malloc"] == "jemalloc" for line in first_lines), \
+        "every agent allocates through the preloaded jemalloc by default"
 
 
 def test_an_agent_killed_while_a_discovery_server_is_down_rejoins(lively_policy: Path, tmp_path: Path) -> None:

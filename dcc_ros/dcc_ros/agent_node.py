@@ -60,7 +60,7 @@ from .auth import bad_mac_kind, swarm_key
 from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
-from .qos import LATCHED_QOS, LATCHED_READER_QOS, PEER_WRITER_QOS, WRITER_QOS, inbox_qos, writer_qos
+from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
 from .runtime import checked_executor_kind, run_nodes, spin_while
 from .topics import (
     COMMANDED_TOPIC,
@@ -257,9 +257,7 @@ class AgentNode(Node):
                 topic_of, peer: int) -> Outbox:  # noqa: ANN001
         box = table.get(peer)
         if box is None:
-            reliable = WRITER_QOS if msg_type is ShieldMessage else PEER_WRITER_QOS
-            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer),
-                                                             writer_qos(self.best_effort, reliable)))
+            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort)))
         return box
 
     def ensure_peer_publishers(self, peers: range | list[int]) -> None:

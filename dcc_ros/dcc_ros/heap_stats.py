@@ -8,8 +8,8 @@ jemalloc's `stats.*`): `in_use` (bytes handed out and not freed, every arena) gr
 Python objects or native code (DDS, torch).
 
 glibc keeps freed chunks between live ones, and a node that creates DDS endpoints for hours fragments its heap;
-jemalloc's size-class slabs do not (docs/benchmarks.md#soak). `dcc-swarm --malloc jemalloc` preloads the jemalloc
-that Ray's wheel ships into every process it starts (`malloc_env`).
+jemalloc's size-class slabs do not (docs/benchmarks.md#soak), so `dcc-swarm` preloads the jemalloc that Ray's wheel
+ships into every process it starts (`malloc_env`) unless told `--malloc glibc`.
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ def glibc() -> ctypes.CDLL | None:
         return None
 
 
+@functools.cache
 def jemalloc_library() -> Path | None:
     """The jemalloc shared library that Ray's wheel ships (`ray/core/libjemalloc.so`), found without importing Ray;
     None when Ray or the file is missing."""
@@ -60,7 +61,7 @@ def jemalloc_library() -> Path | None:
 
 
 PRELOAD_ENV = "LD_PRELOAD"
-MALLOCS = ("glibc", "jemalloc")
+MALLOCS = ("jemalloc", "glibc")
 
 
 def malloc_env(env: dict[str, str], malloc: str) -> dict[str, str]:

@@ -7,8 +7,8 @@ Both start from the defaults file, config/swarm.yaml; the launch arguments (`dcc
 override it. Like `dcc-swarm`, it runs every node on UDP over loopback without shared memory
 (`dcc_ros.transport`) unless FASTRTPS_DEFAULT_PROFILES_FILE is set, and signs every protocol message
 (`dcc_ros.keys.launch_key_env`): with DCC_SWARM_KEY's key, the key file `swarm_key_file:=PATH` (mode 0600, or
-DCC_SWARM_KEY_FILE) names, or a fresh key; `no_auth:=true` is the only way to run unsigned. `malloc:=jemalloc`
-makes every node allocate through Ray's jemalloc, preloaded (`dcc_ros.heap_stats.malloc_env`).
+DCC_SWARM_KEY_FILE) names, or a fresh key; `no_auth:=true` is the only way to run unsigned. Every node allocates
+through Ray's jemalloc, preloaded (`dcc_ros.heap_stats.malloc_env`), unless `malloc:=glibc`.
 """
 
 import os
@@ -43,8 +43,9 @@ def _nodes(context):  # noqa: ANN001, ANN202
     # Before the nodes: each takes the launch's environment as it stands when it starts.
     keys = [UnsetEnvironmentVariable(name) if value is None else SetEnvironmentVariable(name, value)
             for name, value in key_env.items()]
-    preload = malloc_env(dict(os.environ), LaunchConfiguration("malloc").perform(context)).get(PRELOAD_ENV)
-    allocator = [SetEnvironmentVariable(PRELOAD_ENV, preload)] if preload else []
+    malloc = LaunchConfiguration("malloc").perform(context)
+    allocator = ([SetEnvironmentVariable(PRELOAD_ENV, malloc_env(dict(os.environ), malloc)[PRELOAD_ENV])]
+                 if malloc == "jemalloc" else [])
     return [*keys, *allocator, monitor, *agents, sim]
 
 
@@ -54,7 +55,7 @@ def generate_launch_description() -> LaunchDescription:
     args += [DeclareLaunchArgument("no_auth", default_value="false", description="run unsigned (no swarm key)"),
              DeclareLaunchArgument("swarm_key_file", default_value="",
                                    description="the swarm key from this file (hex, mode 0600) instead of a fresh one"),
-             DeclareLaunchArgument("malloc", default_value="glibc", choices=list(MALLOCS),
+             DeclareLaunchArgument("malloc", default_value="jemalloc", choices=list(MALLOCS),
                                    description="every node's allocator (jemalloc: Ray's, preloaded)")]
     transport = [SetEnvironmentVariable(name, value)
                  for name, value in profile_env(LOOPBACK_PROFILE, os.environ).items()]

@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--swarm-key-file", default="", metavar="PATH",
                     help="sign with the key in this file (hex, mode 0600; the nodes read it, it stays out of their "
                          "environment): one key for several hosts")
-    ap.add_argument("--malloc", choices=MALLOCS, default="glibc",
+    ap.add_argument("--malloc", choices=MALLOCS, default="jemalloc",
                     help="the allocator of every process started (jemalloc: Ray's, preloaded; it keeps the heap of a "
                          "node that runs for hours from fragmenting, docs/benchmarks.md#soak)")
     ap.add_argument("--executor", choices=list(EXECUTORS), default=sim["executor"],
