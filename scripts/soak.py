@@ -742,7 +742,8 @@ class Soak:
     def killed_mid_step(self) -> dict[tuple[int, int], set[int]]:
         """(segment, trace line index) -> the agents SIGKILLed while that step was in progress: the killed process's
         requests for it went out, and its respawned process decided the step again from a fresh hidden state (other
-        requests). The first two lines after the kill: a line is seen up to one sampling period after it is written."""
+        requests). The lines seen from the kill until the new process was back, and two more: a line is seen up to
+        one sampling period after it is written, and a busy swarm of 64 steps on while the agent is away."""
         seen_in: dict[int, int] = {}
         lines = []  # (segment, index of the line in its segment), in order of arrival
         for _, seg, _ in self.tail.arrivals:
@@ -753,7 +754,8 @@ class Soak:
         for f in self.faults:
             if f.kind == "agent_kill":
                 first = bisect.bisect_right(times, f.t)
-                for line in lines[first:first + 2]:
+                back = bisect.bisect_right(times, f.t + (f.agent_back_s or 0.0))
+                for line in lines[first:max(first, back) + 2]:
                     killed.setdefault(line, set()).add(int(f.detail["agent"]))
         return killed
 

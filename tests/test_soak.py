@@ -92,6 +92,10 @@ def test_short_soak_keeps_every_invariant_under_every_kind_of_fault(lively_polic
     assert report["monitor_steps_compared"] > 0.5 * report["steps"] and report["monitor_mismatches"] == 0
     assert report["unrecovered_faults"] == [] and report["leaked"] == []
     assert report["segments"] >= 3, "every simulator and monitor restart started a fresh segment"
+    ready = [line for log in (out / "sim").glob("seg_*/logs/monitor.log") for line in log.read_text().splitlines()
+             if "ready after" in line]
+    assert len(ready) >= report["segments"] and all("acked by 8 of 8 agents" in line for line in ready), \
+        "each monitor counted only once every agent's writers had matched its readers"
     killed = [f for f in report["faults"] if f["kind"] == "launcher_kill"]
     assert all(f["left_after_kill"] == [] and f["agent_back_s"] <= f["bound_s"] for f in killed), killed
     assert all(f["recovered_s"] <= f["bound_s"] for f in report["faults"])

@@ -32,7 +32,7 @@ from dcc_msgs.msg import Action, Observation, Reply, Request, ShieldMessage
 from geometry_msgs.msg import Point, PoseArray, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from dcc_core.planning.distributed_shield import (
@@ -60,13 +60,16 @@ from .auth import bad_mac_kind, swarm_key
 from .drops import DropCounter
 from .geometry import cell_center
 from .params import declare_config
-from .qos import LATCHED_QOS, LATCHED_READER_QOS, WRITER_QOS, inbox_qos, writer_qos
+from .qos import LATCHED_QOS, LATCHED_READER_QOS, PEER_WRITER_QOS, WRITER_QOS, inbox_qos, writer_qos
 from .runtime import checked_executor_kind, run_nodes, spin_while
 from .topics import (
     COMMANDED_TOPIC,
+    MONITOR_HELLO_TOPIC,
+    MONITOR_NODE,
     action_topic,
     goal_pose_topic,
     markers_topic,
+    monitor_ack_topic,
     observation_topic,
     ready_topic,
     reply_topic,
@@ -244,6 +247,16 @@ class AgentNode(Node):
         self.inbox_readers = config.inbox_readers
         self.ready_since, self.ready_reported = time.monotonic(), False
         self.ready_timer = self.create_timer(0.2, self.check_ready)
+        # A (re)started monitor may count only once this agent's writers have matched its readers on this side: a
+        # writer that matches a reader late sends it only its last few samples. The monitor's hello names its run;
+        # the agent acks it once every writer it has matched a reader of that monitor.
+        self.monitor_ack_pub = self.create_publisher(String, monitor_ack_topic(agent_id), LATCHED_QOS)
+        self.monitor_hello, self.monitor_acked = "", ""
+        self.acked_monitors: set[bytes] = set()  # participants of monitors acked before, whose readers linger
+        self.hello_matched: dict[str, set[bytes]] = {}  # writer topic -> the new monitor participants it matched
+        self.create_subscription(String, MONITOR_HELLO_TOPIC, self.on_monitor_hello, LATCHED_QOS)
+        self.monitor_timer = self.create_timer(0.25, self.check_monitor_matched)
+        self.monitor_timer.cancel()
         # One periodic watchdog bounds every wait against a deadline held here: re-arming a one-shot timer
         # twice per step woke the executor's timer thread twice per step; the watchdog wakes a few times
         # per timeout, so a wait ends between 1 and 1.25 times its bound.
@@ -257,7 +270,9 @@ class AgentNode(Node):
                 topic_of, peer: int) -> Outbox:  # noqa: ANN001
         box = table.get(peer)
         if box is None:
-            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer), writer_qos(self.best_effort)))
+            reliable = WRITER_QOS if msg_type is ShieldMessage else PEER_WRITER_QOS
+            box = table[peer] = Outbox(self.create_publisher(msg_type, topic_of(peer),
+                                                             writer_qos(self.best_effort, reliable)))
         return box
 
     def ensure_peer_publishers(self, peers: range | list[int]) -> None:
@@ -308,13 +323,15 @@ class AgentNode(Node):
         if not self.delayed:
             self.delay_timer.cancel()
 
+    def _outboxes(self) -> list[Outbox]:
+        return [*self.request_out.values(), *self.reply_out.values(), *self.shield_out.values()]
+
     def check_ready(self) -> None:
         """Start barrier: every endpoint we created has matched its readers (writer-side view)."""
         if not self.context.ok():  # shutting down
             return
         short = [] if self.action_pub.get_subscription_count() >= 1 else [self.action_pub.topic_name]
-        short += [box.publisher.topic_name
-                  for box in (*self.request_out.values(), *self.reply_out.values(), *self.shield_out.values())
+        short += [box.publisher.topic_name for box in self._outboxes()
                   if box.publisher.get_subscription_count() < self.inbox_readers]
         if short:
             waited = time.monotonic() - self.ready_since
@@ -327,6 +344,30 @@ class AgentNode(Node):
         self.ready_pub.publish(Bool(data=True))
         # Its time stamp marks one phase of the swarm's start.
         self.get_logger().info(f"endpoints matched ({time.process_time():.2f} s of CPU so far)")
+
+    def on_monitor_hello(self, msg: String) -> None:
+        if msg.data and msg.data != self.monitor_acked:
+            self.monitor_hello, self.hello_matched = msg.data, {}
+            self.monitor_timer.reset()
+
+    def check_monitor_matched(self) -> None:
+        """Ack the monitor's hello once each writer lists a reader of a monitor not acked before and has matched
+        every reader listed (a killed monitor's readers stay listed, and matched, until its lease runs out)."""
+        if not self.context.ok():
+            return
+        for box in self._outboxes():
+            topic = box.publisher.topic_name
+            if topic in self.hello_matched:  # matched at an earlier check
+                continue
+            listed = self.get_subscriptions_info_by_topic(topic)
+            new = {bytes(e.endpoint_gid[:12]) for e in listed if e.node_name == MONITOR_NODE} - self.acked_monitors
+            if not new or box.publisher.get_subscription_count() < len(listed):
+                return
+            self.hello_matched[topic] = new
+        self.monitor_timer.cancel()
+        self.acked_monitors.update(*self.hello_matched.values())
+        self.monitor_acked = self.monitor_hello
+        self.monitor_ack_pub.publish(String(data=self.monitor_hello))
 
     # --- step 1: observation -> propose -> round 1 ----------------------------------------------------
     def _stamp(self) -> bytes:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import sys
 import time
 from collections import Counter, defaultdict
@@ -23,14 +24,24 @@ from pathlib import Path
 from dcc_msgs.msg import CommStats, EpisodeStatus, Reply, Request, ShieldMessage
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, String
 
 from . import wire
 from .auth import bad_mac_kind, swarm_key
 from .params import declare_config
 from .qos import EVENT_QOS, LATCHED_QOS, inbox_qos
 from .runtime import run_node
-from .topics import COMM_STATS_TOPIC, MONITOR_READY_TOPIC, STATUS_TOPIC, reply_topic, request_topic, shield_topic
+from .topics import (
+    COMM_STATS_TOPIC,
+    MONITOR_HELLO_TOPIC,
+    MONITOR_NODE,
+    MONITOR_READY_TOPIC,
+    STATUS_TOPIC,
+    monitor_ack_topic,
+    reply_topic,
+    request_topic,
+    shield_topic,
+)
 
 DRAIN_SETTLE_S = 0.5  # an ended episode closes when its requests are all counted and this long passed quietly,
 DRAIN_QUIET_S = 2.0  # or after this long without one of its messages,
@@ -110,7 +121,7 @@ class MonitorConfig:
 
 class MonitorNode(Node):
     def __init__(self) -> None:
-        super().__init__("dcc_monitor")
+        super().__init__(MONITOR_NODE)
         c = declare_config(self, MonitorConfig)
         n = c.num_agents
         self.out_dir = Path(c.out_dir) if c.out_dir else None
@@ -162,6 +173,15 @@ class MonitorNode(Node):
         self.joined_running = False  # the status says an episode runs: the swarm will not go quiet for us
         self.ready_pub = self.create_publisher(Bool, MONITOR_READY_TOPIC, LATCHED_QOS)
         self.ready_pub.publish(Bool(data=False))
+        # Matched on this side is not matched on the writers' side, and a writer sends a reader it matches late only
+        # its last few samples: each agent acks this run's hello once its writers have matched our readers.
+        self.hello = f"{os.getpid()}-{time.time_ns()}"
+        self.num_agents, self.acks = n, {}  # agent -> the hello it acked last
+        for i in range(n):
+            self.create_subscription(String, monitor_ack_topic(i), lambda m, i=i: self.acks.__setitem__(i, m.data),
+                                     LATCHED_QOS)
+        self.hello_pub = self.create_publisher(String, MONITOR_HELLO_TOPIC, LATCHED_QOS)
+        self.hello_pub.publish(String(data=self.hello))
         self.ready_timer = self.create_timer(0.2, self.check_ready)
 
     def check_ready(self) -> None:
@@ -186,15 +206,21 @@ class MonitorNode(Node):
             self.listed_writers, self.graph_changed = listed, now
         settled = (self.joined_running or now - self.last_arrival >= READY_QUIET_S) and (
             now - self.graph_changed >= READY_QUIET_S)
-        if (missing or not settled) and now - self.started < READY_MAX_S:
+        unacked = [i for i in range(self.num_agents) if self.acks.get(i) != self.hello]
+        if (missing or unacked or not settled) and now - self.started < READY_MAX_S:
             return
         if missing:
             self.get_logger().warning(f"ready after {READY_MAX_S:.0f}s with {len(missing)} inboxes not fully "
                                       f"matched (first: {missing[0]}); their earlier messages may be missed")
+        if unacked:
+            self.get_logger().warning(f"ready after {READY_MAX_S:.0f}s without the ack of agents {unacked}: their "
+                                      "writers may not have matched this monitor, and their earlier messages may be "
+                                      "missed")
         self.ready_timer.cancel()
         self.is_ready = True
         self.ready_pub.publish(Bool(data=True))
-        self.get_logger().info(f"ready after {now - self.started:.1f}s: counting from here on "
+        self.get_logger().info(f"ready after {now - self.started:.1f}s, acked by {self.num_agents - len(unacked)} of "
+                               f"{self.num_agents} agents: counting from here on "
                                f"({self.rejected['before-ready']} earlier messages not counted)")
 
     def _counts(self, episode: int, step: int) -> StepCounts:

@@ -8,6 +8,8 @@ POSES_TOPIC = "/dcc/poses"
 GOALS_TOPIC = "/dcc/goals"
 COMM_STATS_TOPIC = "/dcc/comm_stats"
 MONITOR_READY_TOPIC = "/dcc/monitor_ready"  # std_msgs/Bool, latched: the monitor counts from here on
+MONITOR_HELLO_TOPIC = "/dcc/monitor_hello"  # std_msgs/String, latched: a name of this monitor's run (pid, start)
+MONITOR_NODE = "dcc_monitor"  # the monitor's node: agents look for its readers in the graph
 COMMANDED_TOPIC = "/dcc/commanded"  # PoseArray: the cells the last step commanded (the robots' targets)
 
 
@@ -41,6 +43,11 @@ def shield_topic(agent_id: int) -> str:
 def ready_topic(agent_id: int) -> str:
     """std_msgs/Bool, latched: true once every endpoint of the agent is matched (the start barrier)."""
     return f"{agent_ns(agent_id)}/dcc/ready"
+
+
+def monitor_ack_topic(agent_id: int) -> str:
+    """std_msgs/String, latched: the hello of the monitor whose readers every writer of the agent has matched."""
+    return f"{agent_ns(agent_id)}/dcc/monitor_ack"
 
 
 def markers_topic(agent_id: int) -> str:
