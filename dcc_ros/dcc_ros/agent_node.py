@@ -249,7 +249,7 @@ class AgentNode(Node):
         self.ready_timer = self.create_timer(0.2, self.check_ready)
         # A (re)started monitor may count only once this agent's writers have matched its readers on this side: a
         # writer that matches a reader late sends it only its last few samples. The monitor's hello names its run;
-        # the agent acks it once every writer it has matched a reader of that monitor.
+        # the agent acks it once each of its writers has matched a reader of that monitor.
         self.monitor_ack_pub = self.create_publisher(String, monitor_ack_topic(agent_id), LATCHED_QOS)
         self.monitor_hello, self.monitor_acked = "", ""
         self.acked_monitors: set[bytes] = set()  # participants of monitors acked before, whose readers linger
