@@ -755,7 +755,7 @@ class Soak:
             if f.kind == "agent_kill":
                 first = bisect.bisect_right(times, f.t)
                 back = bisect.bisect_right(times, f.t + (f.agent_back_s or 0.0))
-                for line in lines[first:max(first, back) + 2]:
+                for line in lines[first:back + 2]:
                     killed.setdefault(line, set()).add(int(f.detail["agent"]))
         return killed
 
