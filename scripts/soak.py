@@ -52,7 +52,7 @@ sys.path.insert(0, str(ROOT))
 BIN = Path(sys.executable).parent
 
 from dcc_ros.heap_stats import HEAP_STATS_ENV, MALLOCS, malloc_env  # noqa: E402
-from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, RANGE_ENV  # noqa: E402
+from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, RANGE_ENV, SERVER_TRANSPORT_ENV  # noqa: E402
 
 TAG_ENV = "DCC_SOAK_RUN"  # every process of the run inherits it: how leaks are found, whoever their parent
 FAULT_CONTROL_ENV = "DCC_FAULT_CONTROL"
@@ -325,8 +325,8 @@ class Soak:
         argv = [binary, "-i", str(k), "-l", "127.0.0.1", "-p", str(self.ds_ports[k]),
                 "-x", f"dcc_discovery_server@{LOOPBACK_PROFILE}"]
         log = open(self.out / "logs" / f"discovery_server_{k}.log", "a")  # noqa: SIM115
-        self.ds[k] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env(),
-                                      preexec_fn=_pdeathsig)
+        self.ds[k] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                      env={**self.env(), **SERVER_TRANSPORT_ENV}, preexec_fn=_pdeathsig)
         log.close()
 
     def servers(self) -> str:
@@ -425,6 +425,9 @@ class Soak:
                     self.rss.setdefault(p.pid, []).append((t, *mib))
                     self.rss_name[p.pid] = f"dcc_agent_{agent}"
                     self.shm_seen |= mapped_shm(p.pid)
+                for server in self.ds:  # a SIGKILLed server's segment would outlive it too
+                    if server is not None and server.poll() is None:
+                        self.shm_seen |= mapped_shm(server.pid)
             time.sleep(0.2)
 
     # --- supervision: restart what a fault (or anything else) ended -----------------------------------------

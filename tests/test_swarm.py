@@ -137,11 +137,13 @@ def test_transport_profile_keeps_the_users_and_turns_localhost_into_subnet() -> 
 
 def test_swarm_on_one_host_maps_no_shared_memory_even_under_localhost(lively_policy: Path, instance_files: list[Path],
                                                                      ros_env: dict[str, str], tmp_path: Path) -> None:
-    """Fast DDS's SHM transport stays off (a participant killed in its SHM port's creation blocks later ones)."""
+    """Fast DDS's SHM transport stays off, in the discovery servers too (a participant killed in its SHM port's
+    creation blocks later ones, and a SIGKILLed one leaves its segment in /dev/shm)."""
     env = {k: v for k, v in ros_env.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     proc = subprocess.Popen([str(BIN / "dcc-swarm"), "--policy", str(lively_policy), "--test-set",
-                             str(instance_files[6]), "--max-steps", "100000", "--out", str(tmp_path / "o")],
+                             str(instance_files[6]), "--max-steps", "100000", "--discovery", "server",
+                             "--out", str(tmp_path / "o")],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -150,8 +152,8 @@ def test_swarm_on_one_host_maps_no_shared_memory_even_under_localhost(lively_pol
             time.sleep(0.2)
         assert read_trace(trace), "the swarm never stepped"
         nodes = [p for p in psutil.Process(proc.pid).children(recursive=True) if "--ros-args" in p.cmdline()
-                 or p.name().startswith("dcc_agent")]
-        assert len(nodes) >= 10, "monitor, 8 agents and the simulator should be running"
+                 or p.name().startswith(("dcc_agent", "fast-discovery"))]
+        assert len(nodes) >= 12, "two discovery servers, monitor, 8 agents and the simulator should be running"
         for node in nodes:
             shared = [m.path for m in node.memory_maps() if m.path.startswith("/dev/shm/fastrtps")]
             assert not shared, f"{node.cmdline()} maps {shared}"

@@ -12,6 +12,10 @@ from pathlib import Path
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"  # the source tree's (dcc_ros is installed editable)
 LOOPBACK_PROFILE = CONFIG / "fastdds_loopback.xml"  # one host: UDP on 127.0.0.1, no SHM
+# fast-discovery-server opens Fast DDS's builtin transports, SHM among them, whatever its profile's transports say
+# (its profile's socket buffers do hold); a SIGKILLed server then leaves an 8 MiB segment in /dev/shm, and the
+# hazard above. This variable is the one choice it keeps: UDP only.
+SERVER_TRANSPORT_ENV = {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}
 UDP_PROFILE = CONFIG / "fastdds_udp_only.xml"  # one host's share of a large swarm across hosts: UDP everywhere
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 RANGE_ENV = "ROS_AUTOMATIC_DISCOVERY_RANGE"

@@ -20,6 +20,7 @@ from dcc_ros.lifetime import die_with_parent
 from dcc_ros.progress import EpisodeProgress
 from dcc_ros.swarm.plan import DISCOVERY_ENV, SUPER_CLIENT_ENV, agents_here
 from dcc_ros.swarm.summary import read_start_failure, start_failure_text
+from dcc_ros.transport import SERVER_TRANSPORT_ENV
 
 # The nice value of the processes that serve every participant, the discovery servers and the monitor: among 100+
 # busy agent processes on 2 cores at the default priority a server's receive queue stood full (8 MiB, datagrams
@@ -142,7 +143,8 @@ class Launcher:
         logs.mkdir(parents=True, exist_ok=True)
         for k, argv in enumerate(server_argvs):  # the first keeps the single server's log name
             name = "discovery_server" + (f"_{k}" if k else "")
-            self.discovery_servers.append(Child(name, argv, logs / f"{name}.log", preexec=_server_preexec))
+            self.discovery_servers.append(Child(name, argv, logs / f"{name}.log", extra_env=SERVER_TRANSPORT_ENV,
+                                                preexec=_server_preexec))
             self.discovery_servers[-1].start(env)
         # With a discovery server, the monitor is a super client: it learns every endpoint, as `ros2 bag` would.
         monitor_env = {SUPER_CLIENT_ENV: "TRUE"} if env.get(DISCOVERY_ENV) else {}
