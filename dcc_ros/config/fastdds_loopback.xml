@@ -38,7 +38,8 @@
     </rtps>
   </participant>
   <!-- The discovery server dcc-swarm starts (fast-discovery-server -x dcc_discovery_server@THIS_FILE): the same
-       transport and buffers; its id, address and port come from its flags. -->
+       buffers; its id, address and port come from its flags. The tool opens Fast DDS's builtin transports whatever
+       the transports below say, so dcc-swarm also sets FASTDDS_BUILTIN_TRANSPORTS=UDPv4 (no SHM) for it. -->
   <participant profile_name="dcc_discovery_server">
     <rtps>
       <sendSocketBufferSize>4194304</sendSocketBufferSize>

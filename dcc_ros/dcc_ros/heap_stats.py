@@ -71,7 +71,7 @@ def malloc_env(env: dict[str, str], malloc: str) -> dict[str, str]:
         return env
     library = jemalloc_library()
     if library is None:
-        raise ValueError("jemalloc allocator: Ray's ray/core/libjemalloc.so was not found (install ray, or choose "
+        raise ValueError("--malloc jemalloc: Ray's ray/core/libjemalloc.so was not found (install ray, or choose "
                          "glibc: --malloc glibc, or malloc:=glibc at launch)")
     preloaded = env.get(PRELOAD_ENV, "").split()
     if str(library) in preloaded:
