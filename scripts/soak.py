@@ -52,6 +52,7 @@ sys.path.insert(0, str(ROOT))
 BIN = Path(sys.executable).parent
 
 from dcc_ros.heap_stats import HEAP_STATS_ENV, MALLOCS, malloc_env  # noqa: E402
+from dcc_ros.swarm.plan import discovery_server_argv  # noqa: E402
 from dcc_ros.transport import LOOPBACK_PROFILE, PROFILES_ENV, RANGE_ENV, SERVER_TRANSPORT_ENV  # noqa: E402
 
 TAG_ENV = "DCC_SOAK_RUN"  # every process of the run inherits it: how leaks are found, whoever their parent
@@ -321,9 +322,7 @@ class Soak:
         return malloc_env(env, self.args.malloc)  # the discovery servers too, as dcc-swarm's own
 
     def start_ds(self, k: int) -> None:
-        binary = str(BIN / "fast-discovery-server")
-        argv = [binary, "-i", str(k), "-l", "127.0.0.1", "-p", str(self.ds_ports[k]),
-                "-x", f"dcc_discovery_server@{LOOPBACK_PROFILE}"]
+        argv = discovery_server_argv(k, "127.0.0.1", self.ds_ports[k], str(LOOPBACK_PROFILE))
         log = open(self.out / "logs" / f"discovery_server_{k}.log", "a")  # noqa: SIM115
         self.ds[k] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
                                       env={**self.env(), **SERVER_TRANSPORT_ENV}, preexec_fn=_pdeathsig)

@@ -33,7 +33,6 @@ from dcc_ros.runtime import EXECUTORS
 from dcc_ros.swarm.plan import (
     DISCOVERY_ENV,
     SERVER_ABOVE,
-    SERVER_PROFILE,
     agents_here,
     discovery_plan,
     instance_size,
@@ -222,9 +221,14 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"dcc-swarm: {err}", file=sys.stderr)
         return 2
+    profile = transport_profile(args, n)
+    if profile is not None:
+        env.update(profile_env(profile, env))
+    # The servers take their own profile from the participants' file when it is one of the stack's.
+    ours = env.get(PROFILES_ENV) in (str(LOOPBACK_PROFILE), str(UDP_PROFILE))
     processes = -(-n // args.agents_per_process)
     try:
-        discovery, server_address, server_argvs = discovery_plan(args, processes)
+        discovery, server_address, server_argvs = discovery_plan(args, processes, env[PROFILES_ENV] if ours else None)
     except (ValueError, FileNotFoundError) as err:
         print(f"dcc-swarm: {err}", file=sys.stderr)
         return 2
@@ -232,14 +236,6 @@ def run(args: argparse.Namespace) -> int:
         env[DISCOVERY_ENV] = server_address  # every participant is a client of the server
     else:
         env.pop(DISCOVERY_ENV, None)
-    profile = transport_profile(args, n)
-    if profile is not None:
-        env.update(profile_env(profile, env))
-    if env.get(PROFILES_ENV) in (str(LOOPBACK_PROFILE), str(UDP_PROFILE)):
-        # A discovery server reads no profile from the environment: it takes its own, in the participants'
-        # file, by flag (above all its socket buffers: it receives every participant's announcements).
-        for argv in server_argvs:
-            argv += ["-x", f"{SERVER_PROFILE}@{env[PROFILES_ENV]}"]
     # A fresh key unless one is given (children inherit it; it is never written to disk), or a key file's path.
     try:
         key_env = launch_key_env(env, args.no_auth, args.swarm_key_file)

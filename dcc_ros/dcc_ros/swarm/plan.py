@@ -118,6 +118,17 @@ def discovery_server_binary() -> str:
     return found
 
 
+def discovery_server_argv(server_id: int, host: str, port: int, profiles_file: str | None = None) -> list[str]:
+    """argv of one discovery server; with `profiles_file`, the server takes its own profile (SERVER_PROFILE) from it.
+
+    A discovery server reads no profile from the environment, so the participants' file is given by flag (above
+    all its socket buffers: it receives every participant's announcements)."""
+    argv = [discovery_server_binary(), "-i", str(server_id), "-l", host, "-p", str(port)]
+    if profiles_file is not None:
+        argv += ["-x", f"{SERVER_PROFILE}@{profiles_file}"]
+    return argv
+
+
 def server_addresses(spec: str) -> list[tuple[str, int]]:
     """--discovery-server 'HOST:PORT[;HOST:PORT...]' -> [(host, port)]: Fast DDS's list, a server's id its position."""
     addresses = []
@@ -129,7 +140,8 @@ def server_addresses(spec: str) -> list[tuple[str, int]]:
     return addresses
 
 
-def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, list[list[str]]]:
+def discovery_plan(args: argparse.Namespace, processes: int,
+                   profiles_file: str | None = None) -> tuple[str, str, list[list[str]]]:
     """(mode, ROS_DISCOVERY_SERVER's value, argv of each server to start here) for this run.
 
     dcc-swarm starts `--discovery-servers` servers (2 by default) and makes every node a client of all of them, so
@@ -151,7 +163,7 @@ def discovery_plan(args: argparse.Namespace, processes: int) -> tuple[str, str, 
             raise ValueError(f"--discovery-servers must be >= 1, got {args.discovery_servers}")
         addresses = [("127.0.0.1", free_udp_port()) for _ in range(args.discovery_servers)]
         served = list(enumerate(addresses))
-    argvs = [[discovery_server_binary(), "-i", str(k), "-l", host, "-p", str(port)] for k, (host, port) in served]
+    argvs = [discovery_server_argv(k, host, port, profiles_file) for k, (host, port) in served]
     return "server", ";".join(f"{host}:{port}" for host, port in addresses), argvs
 
 
