@@ -145,7 +145,8 @@ def discovery_plan(args: argparse.Namespace, processes: int,
     """(mode, ROS_DISCOVERY_SERVER's value, argv of each server to start here) for this run.
 
     dcc-swarm starts `--discovery-servers` servers (2 by default) and makes every node a client of all of them, so
-    that a node started or respawned while one is down still finds its peers through another."""
+    that a node started or respawned while one is down still finds its peers through another. `profiles_file`: the
+    participants' Fast DDS profile file the servers take theirs from (`discovery_server_argv`)."""
     mode = args.discovery
     if mode == "auto":
         mode = "server" if processes > SERVER_ABOVE or args.discovery_server else "simple"
