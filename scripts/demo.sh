@@ -3,16 +3,16 @@
 # the RR-N2 baseline in process, both drawn side by side with their request and reply edges.
 # Each agent is its own OS process; they talk over DDS with the two-round DCC protocol.
 #
-# The default case (16 agents on 40x40, case 5 of the project's test set) is one where agents meet in a
-# corridor and ask each other about 100 times, and where RR-N2, asking its two nearest neighbours at every
-# step, deadlocks: the same policy solves it with DCC's requests and not with RR-N2's.
+# The default case (16 agents on 40x40, case 15 of the project's test set) is one where the policy solves it
+# with 55 DCC requests and RR-N2, asking its two nearest neighbours at every step, deadlocks: the same weights
+# solve it with DCC's requests and not with RR-N2's.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PY="$ROOT/.venv/bin"
 OUT="${DEMO_OUT:-$ROOT/out/demo}"
 POLICY="${DEMO_POLICY:-$ROOT/models/dcc_policy.pt}"
 TESTSET="${DEMO_TESTSET:-$ROOT/data/testsets/40length_16agents_0.3density.pth.gz}"
-CASE="${DEMO_CASE:-5}"
+CASE="${DEMO_CASE:-15}"
 [ -f "$POLICY" ] || { echo "demo: no policy at $POLICY (train one: see models/dcc_policy.md)" >&2; exit 2; }
 [ -f "$TESTSET" ] || { echo "demo: no test set at $TESTSET" >&2; exit 2; }
 MAX_STEPS="${DEMO_MAX_STEPS:-0}"  # 0: the paper's step limit for the map size
