@@ -3,9 +3,8 @@
 # the RR-N2 baseline in process, both drawn side by side with their request and reply edges.
 # Each agent is its own OS process; they talk over DDS with the two-round DCC protocol.
 #
-# The default case (16 agents on 40x40, case 15 of the project's test set) is one where the policy solves it
-# with 55 DCC requests and RR-N2, asking its two nearest neighbours at every step, deadlocks: the same weights
-# solve it with DCC's requests and not with RR-N2's.
+# The default case (16 agents on 40x40, case 15 of the project's test set) shows why whom to ask matters: the
+# policy solves it with 55 DCC requests, while RR-N2 (asking its two nearest neighbours at every step) deadlocks.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PY="$ROOT/.venv/bin"

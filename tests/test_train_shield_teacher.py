@@ -137,6 +137,17 @@ def test_guard_rolls_back_after_two_significant_drops_and_halves_the_rate():
     assert score(results) == pytest.approx(0.75) and standard_error(results) == pytest.approx(0.025)
 
 
+def test_a_score_over_other_validation_cases_starts_a_new_best_instead_of_counting_a_drop():
+    net = make_lively(DCCNet(), seed=1)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-5)
+    guard = Guard(GuardConfig(val_every=1), _Scripted([0.9, 0.6, 0.6, 0.6]))
+    assert guard.validate(0, net, optimizer, 1e-5)["event"] == "best"
+    guard.evaluator = _Scripted([0.6, 0.6, 0.55], cases=50)  # resumed with a smaller subset
+    events = [guard.validate(u, net, optimizer, 1e-5)["event"] for u in (1, 2, 3)]
+    assert events == ["best", "validated", "validated"] and guard.rollbacks == 0
+    assert guard.best["updates"] == 1 and guard.best["cases"] == {"v.pth.gz": 50}
+
+
 def test_off_goal_reads_the_heuristic_at_the_agents_cell():
     grid = np.zeros((5, 5), np.int64)
     world = MAPFWorld(grid, np.array([[2, 2], [0, 0]]), np.array([[2, 2], [4, 4]]))

@@ -57,6 +57,11 @@ def standard_error(results: dict[str, dict[str, float]]) -> float:
     return math.sqrt(var) / max(1, total)
 
 
+def set_cases(results: dict[str, dict[str, float]]) -> dict[str, int]:
+    """Which validation cases a score is over: each set's name and its case count."""
+    return {name: int(r["cases"]) for name, r in results.items()}
+
+
 def score(results: dict[str, dict[str, float]]) -> float:
     """The case-weighted mean success over the validation sets."""
     total = sum(r["cases"] for r in results.values())
@@ -145,8 +150,11 @@ class Guard:
         results = self.evaluator(net)
         record: dict[str, Any] = {"updates": updates, "score": score(results), "se": standard_error(results),
                                   "lr": lr, "flip_share": self.last_flip, "sets": results, "event": "validated"}
-        if self.best is None or record["score"] > self.best["score"]:
-            self.best = {k: record[k] for k in ("updates", "score", "se")}
+        # A score is comparable only with one over the same cases: a run resumed with other sets starts anew.
+        same_sets = self.best is not None and self.best.get("cases") == set_cases(results)
+        if not same_sets or record["score"] > self.best["score"]:
+            self.best = {"updates": updates, "score": record["score"], "se": record["se"],
+                         "cases": set_cases(results)}
             self.best_state = {"model": copy.deepcopy(net.state_dict()),
                                "optimizer": copy.deepcopy(optimizer.state_dict())}
             self.drops = 0
