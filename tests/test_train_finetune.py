@@ -179,3 +179,19 @@ def test_value_fit_moves_only_v_so_the_greedy_policy_stays_and_the_td_error_fall
     trainer.update()  # then the whole network
     after = trainer.net.state_dict()
     assert sum(not torch.equal(after[k], before[k]) for k in after) > 4
+
+
+def test_the_learner_benchmark_times_an_update_the_learner_really_takes():
+    from dcc_core.policy.model import DCCNet
+    from dcc_core.train.qlearn import QLearner
+
+    from .conftest import load_script
+
+    bench = load_script("bench_learner")
+    batch = bench.synthetic_batch(np.random.default_rng(0), batch=2, agents=3, burn_in=4, request_share=0.5)
+    assert batch.requests.any() and batch.learn.sum() == 2  # one learned step per window, some pairs asking
+    net = DCCNet()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    metrics, _, td_abs = QLearner(net, 0.99, 2, 2e-4, (), 0.5, 40.0, 1750, learn_agent0_only=True).update(batch)
+    assert np.isfinite(metrics["loss"]) and td_abs.shape == (2, 1)
+    assert any(not torch.equal(before[k], v) for k, v in net.state_dict().items())
