@@ -151,10 +151,10 @@ class Guard:
         record: dict[str, Any] = {"updates": updates, "score": score(results), "se": standard_error(results),
                                   "lr": lr, "flip_share": self.last_flip, "sets": results, "event": "validated"}
         # A score is comparable only with one over the same cases: a run resumed with other sets starts anew.
-        same_sets = self.best is not None and self.best.get("cases") == set_cases(results)
+        cases = set_cases(results)
+        same_sets = self.best is not None and self.best.get("cases") == cases
         if not same_sets or record["score"] > self.best["score"]:
-            self.best = {"updates": updates, "score": record["score"], "se": record["se"],
-                         "cases": set_cases(results)}
+            self.best = {"updates": updates, "score": record["score"], "se": record["se"], "cases": cases}
             self.best_state = {"model": copy.deepcopy(net.state_dict()),
                                "optimizer": copy.deepcopy(optimizer.state_dict())}
             self.drops = 0
