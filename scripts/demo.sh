@@ -4,7 +4,7 @@
 # Each agent is its own OS process; they talk over DDS with the two-round DCC protocol.
 #
 # The default case (16 agents on 40x40, case 15 of the project's test set) shows why whom to ask matters: the
-# policy solves it with 55 DCC requests, while RR-N2 (asking its two nearest neighbours at every step) deadlocks.
+# policy solves it in 61 steps with 61 DCC requests; RR-N2 (its two nearest neighbours at every step) takes 78 and 1,455.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PY="$ROOT/.venv/bin"
